@@ -1,0 +1,42 @@
+# hmlib: replication bundle of HeteroMorpheus (Hao et al.). `make help` lists the targets.
+PYTHON ?= python3.11
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+PROFILE ?= cpu
+WORKERS ?= 1
+THREADS ?= 2
+export OMP_NUM_THREADS ?= $(THREADS)
+export HMLIB_THREADS ?= $(THREADS)
+
+.DEFAULT_GOAL := help
+.PHONY: help setup test test-all smoke reproduce figures clean
+
+help: ## list the targets
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
+	@echo "  variables: PROFILE=$(PROFILE) (smoke|cpu|paper)  WORKERS=$(WORKERS)  THREADS=$(THREADS)"
+
+$(VENV)/.installed: environment.txt
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/pip install --quiet --upgrade pip
+	$(VENV)/bin/pip install --quiet -r environment.txt
+	$(PY) -m ipykernel install --sys-prefix --name python3 >/dev/null
+	touch $@
+
+setup: $(VENV)/.installed ## create .venv from environment.txt (once)
+
+test: setup ## run the test suite (fails when no test ran)
+	$(PY) -m pytest -q tests
+
+smoke: setup ## the whole chain at the smoke profile (minutes)
+	$(MAKE) reproduce PROFILE=smoke
+
+reproduce: setup ## run the experiments at PROFILE, then every notebook (resumable)
+	$(PY) -m hmlib sweep --profile $(PROFILE) --workers $(WORKERS)
+	$(PY) -m hmlib notebooks --profile $(PROFILE) --run
+
+figures: setup ## regenerate every figure from results/ only (no training)
+	$(PY) -m hmlib notebooks --profile $(PROFILE)
+
+clean: ## remove executed notebooks, caches and checkpoints (keeps results/)
+	rm -rf notebooks/executed .pytest_cache checkpoints
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +

@@ -1,0 +1,3 @@
+from hmlib.cli import main
+
+raise SystemExit(main())
