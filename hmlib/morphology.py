@@ -5,7 +5,8 @@ A body is an (H, W) integer grid, row 0 = top, with the voxel codes below. The e
 """
 from __future__ import annotations
 
-from typing import Any
+import random
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -84,3 +85,28 @@ def validate_body(body: Any, shape: tuple[int, int] | None = None) -> np.ndarray
     if not has_actuator(arr):
         raise ValueError("body has no actuator (voxel type 3 or 4)")
     return arr
+
+
+# Evogym's sample_robot distribution: pd [0.6, 0.2, 0.2, 0.2, 0.2] normalised over 0..4.
+SAMPLE_PD: tuple[float, ...] = (3 / 7, 1 / 7, 1 / 7, 1 / 7, 1 / 7)
+
+
+def _draw(rng: random.Random, pd: Sequence[float]) -> int:
+    u = rng.uniform(0, 1)
+    total = 0.0
+    for i, p in enumerate(pd):
+        total += p
+        if u <= total:
+            return i
+    return len(pd) - 1
+
+
+def sample_body(rng: random.Random, shape: tuple[int, int] = (5, 5),
+                pd: Sequence[float] = SAMPLE_PD) -> np.ndarray:
+    """One body drawn like Evogym's ``sample_robot``: cells i.i.d. from ``pd`` (Python ``random``),
+    rejected until connected and with an actuator. Returns an int64 ``shape`` array."""
+    pd = np.asarray(pd, dtype=float) / float(np.sum(pd))
+    while True:
+        body = np.array([[_draw(rng, pd) for _ in range(shape[1])] for _ in range(shape[0])], dtype=np.int64)
+        if is_connected(body) and has_actuator(body):
+            return body
