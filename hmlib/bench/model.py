@@ -1,0 +1,129 @@
+"""Model throughput and size.
+
+``python -m hmlib bench model --method hm-d --batch 170``: train_samples_per_s (forward +
+backward + grad clip + Adam step of actor and critic, a PPO-style loss, minibatches that mix
+bodies) and infer_samples_per_s (actor + critic forward, no grad, batch ``--infer-batch`` = 240);
+the last line is one JSON object.
+``python -m hmlib params``: parameter counts of every method (actor + critic and one network).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from hmlib.models import METHODS, build
+from hmlib.morphology import sample_body
+
+
+def _threads(value: int | None) -> int:
+    n = int(value if value is not None else os.environ.get("HMLIB_THREADS", 2))
+    torch.set_num_threads(max(1, n))
+    return torch.get_num_threads()
+
+
+def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
+    parser.add_argument("--global-dim", type=int, default=2, help="global features G (Walker 2)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default HMLIB_THREADS or 2)")
+    if command == "params":
+        return
+    parser.add_argument("--method", default="hm-d", choices=METHODS)
+    parser.add_argument("--batch", type=int, default=170, help="training minibatch size")
+    parser.add_argument("--infer-batch", type=int, default=240, help="inference batch size")
+    parser.add_argument("--bodies", type=int, default=15, help="distinct bodies mixed in a batch")
+    parser.add_argument("--seconds", type=float, default=3.0, help="measuring time per phase")
+    parser.add_argument("--warmup", type=int, default=3, help="untimed iterations per phase")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def param_table(global_dim: int = 2) -> list[dict[str, Any]]:
+    """[{method, params (actor + critic), per_network}] for every method."""
+    rows = []
+    for m in METHODS:
+        ac = build(m, global_dim)
+        rows.append({"method": m, "params": ac.n_params(),
+                     "per_network": sum(p.numel() for p in ac.actor.parameters())})
+    return rows
+
+
+def _timed(fn, warmup: int, seconds: float) -> tuple[float, int]:
+    for _ in range(warmup):
+        fn()
+    n, t0 = 0, time.perf_counter()
+    while True:
+        fn()
+        n += 1
+        dt = time.perf_counter() - t0
+        if dt >= seconds and n >= 3:
+            return dt / n, n
+
+
+def bench(method: str, batch: int = 170, infer_batch: int = 240, global_dim: int = 2, bodies: int = 15,
+          seconds: float = 3.0, warmup: int = 3, seed: int = 0) -> dict[str, Any]:
+    """One benchmark row (see the module docstring)."""
+    if batch < 1 or infer_batch < 1 or bodies < 1:
+        raise ValueError("batch, infer-batch and bodies must be >= 1")
+    torch.manual_seed(seed)
+    rng = random.Random(seed)
+    ac = build(method, global_dim)
+    graphs = ac.graphs([sample_body(rng) for _ in range(bodies)])
+    gen = np.random.default_rng(seed)
+    opt = torch.optim.Adam(ac.parameters(), lr=1e-4, eps=1e-5)
+
+    def data(n: int):
+        ids = gen.integers(0, bodies, n)
+        return (torch.randn(n, 25, 8), torch.randn(n, global_dim), ids)
+
+    train_data = [data(batch) for _ in range(4)]
+    actions = torch.randn(batch, 25)
+    adv, ret = torch.randn(batch), torch.randn(batch)
+    state = {"i": 0}
+
+    def train_step() -> None:
+        nodes, glob, ids = train_data[state["i"] % 4]
+        state["i"] += 1
+        g = graphs[ids]
+        lp, ent, v = ac.evaluate_actions(nodes, glob, g, actions)
+        loss = -(lp * adv).mean() + 0.5 * (v - ret).pow(2).mean() - 0.0 * ent.mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(ac.parameters(), 0.5)
+        opt.step()
+
+    inodes, iglob, iids = data(infer_batch)
+    igraph = graphs[iids]
+
+    @torch.no_grad()
+    def infer_step() -> None:
+        ac.act(inodes, iglob, igraph)
+
+    t_train, n_train = _timed(train_step, warmup, seconds)
+    t_inf, n_inf = _timed(infer_step, warmup, seconds)
+    return {"method": method, "batch": batch, "params": ac.n_params(),
+            "train_samples_per_s": round(batch / t_train, 1), "train_ms_per_step": round(1e3 * t_train, 2),
+            "infer_batch": infer_batch, "infer_samples_per_s": round(infer_batch / t_inf, 1),
+            "infer_ms_per_step": round(1e3 * t_inf, 2), "threads": torch.get_num_threads(),
+            "global_dim": global_dim, "bodies": bodies, "torch": torch.__version__,
+            "iters": [n_train, n_inf]}
+
+
+def run(args: argparse.Namespace) -> int:
+    threads = _threads(args.threads)
+    if getattr(args, "_command", None) == "params":
+        rows = param_table(args.global_dim)
+        print(f"{'method':<10} {'actor+critic':>13} {'one network':>12}   (G={args.global_dim})")
+        for r in rows:
+            print(f"{r['method']:<10} {r['params']:>13,} {r['per_network']:>12,}")
+        print(json.dumps({"global_dim": args.global_dim, "threads": threads,
+                          "params": {r["method"]: r["params"] for r in rows}}))
+        return 0
+    row = bench(args.method, args.batch, args.infer_batch, args.global_dim, args.bodies, args.seconds,
+                args.warmup, args.seed)
+    print(json.dumps(row))
+    return 0

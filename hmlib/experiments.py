@@ -1,0 +1,756 @@
+"""The paper's three experiments as resumable runs, and the grid that runs them all.
+
+Python API (the CLI commands ``train``, ``transfer``, ``attention``, ``sweep`` call these):
+
+- :func:`train`: PPO on the task's training bodies; evaluation every ``eval_interval`` iterations
+  (and at iteration 0) on every training body; rows appended to
+  ``<results>/train/<task>/<method>/seed<S>.csv``; checkpoints ``latest.pt`` / ``best.pt`` under
+  ``<checkpoints>/<profile>/<task>/<method>/seed<S>/``.
+- :func:`transfer`: the trained (final) policy evaluated zero-shot on the unseen bodies (iteration 0,
+  no update, frozen observation statistics), then fine-tuned on them (statistics still frozen);
+  rows to ``<results>/transfer/...``; checkpoints ``finetune_latest.pt`` / ``finetune_best.pt``.
+- :func:`attention`: a deterministic rollout of a trained policy on one body; per step one layer's
+  attention (heads averaged, edge types summed: [25, 25]) and its stable rank
+  ``||A||_F^2 / ||A||_2^2``; CSV + NPZ under ``<results>/attention/<task>/<method>/``.
+- :func:`sweep`: every (task, method, seed) chain train -> transfer (-> attention for Pusher/HM),
+  each command in its own subprocess with its thread counts set; complete stages are skipped,
+  incomplete ones resumed.
+
+Results CSV columns: :data:`RESULT_COLUMNS` (one row per evaluation and body; ``eval_return`` is
+the mean over that body's evaluation episodes: 1, or ``catcher_eval_episodes`` on Catcher-v0).
+A CSV may hold rows of several profiles (filter on ``profile``); a run only ever rewrites its own
+profile's rows. Resuming drops this profile's rows past the checkpoint and continues, so a killed
+and resumed run ends with exactly the rows of an uninterrupted one (``wall_s`` aside).
+
+Determinism: the training envs are reset (with a seed derived from the run seed and the
+iteration) right after every checkpoint, and the checkpoint holds every RNG state, so the
+environments never need saving.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import io
+import json
+import os
+import random
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+import hmlib
+from hmlib.config import PROFILES, Profile, get_profile, threads_from_env
+
+RESULT_COLUMNS: tuple[str, ...] = ("task", "method", "seed", "profile", "phase", "iteration", "env_steps",
+                                   "body", "split", "eval_return", "wall_s", "version")
+ATTENTION_COLUMNS: tuple[str, ...] = ("task", "method", "seed", "profile", "body", "step", "layer",
+                                      "stable_rank", "reward", "version")
+EXTRA_METHODS: tuple[str, ...] = ("hm-nd",)
+KNOWN_METHODS: tuple[str, ...] = tuple(hmlib.METHODS) + EXTRA_METHODS
+HM_METHODS: tuple[str, ...] = ("hm-d", "hm-n", "hm-nd")
+CHECKPOINT_FORMAT = 1
+EVAL_SEED = 20240801  # the evaluation envs' reset seed (fixed: Catcher offsets per episode index)
+
+
+# ----------------------------------------------------------------------------- validation, paths
+
+
+def validate(task: str, method: str, seed: int, profile: str) -> Profile:
+    """Check the names of a run before any work; returns the profile. ValueError otherwise."""
+    if task not in hmlib.TASKS:
+        raise ValueError(f"unknown task {task!r}; known: {', '.join(hmlib.TASKS)}")
+    if method not in KNOWN_METHODS:
+        raise ValueError(f"unknown method {method!r}; known: {', '.join(KNOWN_METHODS)}")
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    return get_profile(profile)
+
+
+def result_path(results_dir: str | Path, kind: str, task: str, method: str, seed: int, ext: str = "csv") -> Path:
+    """``<results>/<kind>/<task>/<method>/seed<S>.<ext>`` (kind: train, transfer, attention)."""
+    return Path(results_dir) / kind / task / method / f"seed{seed}.{ext}"
+
+
+def checkpoint_path(checkpoint_dir: str | Path, profile: str, task: str, method: str, seed: int) -> Path:
+    """``<checkpoints>/<profile>/<task>/<method>/seed<S>/``."""
+    return Path(checkpoint_dir) / profile / task / method / f"seed{seed}"
+
+
+def _derived_seed(*parts: int) -> int:
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0])
+
+
+# ----------------------------------------------------------------------------- files
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
+    """``torch.save`` to a temporary file in the same folder, fsync, then atomic rename."""
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    _atomic_write_bytes(path, buf.getvalue())
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    """``torch.load(weights_only=True)`` of a checkpoint (CPU)."""
+    import torch
+
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    """Rows of a results CSV (empty list if absent)."""
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _rewrite_rows(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(columns), lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({c: r[c] for c in columns})
+    _atomic_write_bytes(path, buf.getvalue().encode())
+
+
+def _append_rows(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> None:
+    """Append and flush (fsync) rows; writes the header first if the file is new."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    new = not path.exists() or path.stat().st_size == 0
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(columns), lineterminator="\n")
+        if new:
+            w.writeheader()
+        for r in rows:
+            w.writerow({c: r[c] for c in columns})
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _keep_rows(path: Path, profile: str, max_iteration: int) -> None:
+    """Drop this profile's rows with iteration > max_iteration (-1: all of them); keep others."""
+    rows = read_rows(path)
+    if not rows:
+        return
+    kept = [r for r in rows if r["profile"] != profile or int(r["iteration"]) <= max_iteration]
+    if len(kept) != len(rows):
+        _rewrite_rows(path, kept, RESULT_COLUMNS)
+
+
+# ----------------------------------------------------------------------------- building blocks
+
+
+def _setup_threads(threads: int | None, profile: Profile) -> int:
+    from hmlib.ppo import set_threads
+
+    n = int(threads) if threads else threads_from_env(profile.threads)
+    os.environ["HMLIB_THREADS"] = str(n)
+    set_threads(n)
+    return n
+
+
+def _seed_everything(seed: int) -> None:
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed % (2 ** 32))
+    torch.manual_seed(seed)
+
+
+def robot_bodies(task: str, split: str, n: int) -> list[np.ndarray]:
+    """The first ``n`` bodies of the task's robot set, ``split`` = "train" or "unseen"."""
+    from hmlib.robots import load_robot_set
+
+    rs = load_robot_set(task)
+    bodies = list(rs.train if split == "train" else rs.unseen)
+    if n > len(bodies):
+        raise ValueError(f"profile wants {n} {split} bodies but the {task} robot set has {len(bodies)}")
+    return [np.asarray(b, dtype=np.int64) for b in bodies[:n]]
+
+
+def make_vecenv(task: str, bodies: Sequence[np.ndarray], copies: int, seed: int, threads: int,
+                arch: str = "cpu") -> Any:
+    """The batched simulator (``hmlib.sim.VecEnv``) over ``bodies`` x ``copies``."""
+    from hmlib.sim import VecEnv
+
+    return VecEnv(task, bodies, copies=copies, seed=seed, arch=arch, threads=threads)
+
+
+def build_model(method: str, global_dim: int, overrides: dict[str, Any]) -> Any:
+    """The actor-critic of ``method`` (``hmlib.models.build``)."""
+    from hmlib.models import build
+
+    return build(method, global_dim, **overrides)
+
+
+def _eval_episodes(task: str, profile: Profile) -> int:
+    return profile.catcher_eval_episodes if task == "Catcher-v0" else 1
+
+
+def _make_evaluator(task: str, bodies: Sequence[np.ndarray], profile: Profile, threads: int, arch: str) -> Any:
+    from hmlib.ppo import Evaluator
+
+    k = _eval_episodes(task, profile)
+    env = make_vecenv(task, bodies, copies=k, seed=EVAL_SEED, threads=threads, arch=arch)
+    return Evaluator(env, bodies, episodes=k, seed=EVAL_SEED, max_steps=profile.eval_max_steps)
+
+
+def _bodies_tensor(bodies: Sequence[np.ndarray]) -> Any:
+    import torch
+
+    return torch.as_tensor(np.stack(bodies).astype(np.int64))
+
+
+def _check_identity(ck: dict[str, Any], expect: dict[str, Any], path: Path) -> None:
+    """Refuse a checkpoint of another task/method/seed/profile/config/body set (clear message)."""
+    problems = []
+    for key in ("kind", "task", "method", "seed", "profile"):
+        if ck.get(key) != expect[key]:
+            problems.append(f"{key}: checkpoint has {ck.get(key)!r}, this run wants {expect[key]!r}")
+    if ck.get("config") != expect["config"]:
+        a, b = _flatten(ck.get("config") or {}), _flatten(expect["config"])
+        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+        problems.append("config differs in " + ", ".join(
+            f"{k} (checkpoint {a.get(k)!r} vs {b.get(k)!r})" for k in diff[:8]))
+    if "bodies" in expect:
+        have, want = ck.get("bodies"), expect["bodies"]
+        if have is None or tuple(have.shape) != tuple(want.shape) or not bool((have == want).all()):
+            problems.append("the body set differs from the checkpoint's (robot set changed?)")
+    if problems:
+        raise ValueError(f"checkpoint {path} does not belong to this run: " + "; ".join(problems)
+                         + ". Use another --checkpoint-dir or --overwrite to start over.")
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _status_write(path: Path, status: dict[str, Any]) -> None:
+    _atomic_write_bytes(path, (json.dumps(status, indent=1) + "\n").encode())
+
+
+def read_status(path: Path) -> dict[str, Any] | None:
+    """The JSON status sidecar of a stage (None if absent or unreadable)."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+# ----------------------------------------------------------------------------- the PPO loop
+
+
+@dataclass
+class _Stage:
+    kind: str              # "train" | "finetune"
+    phase: str             # results "phase" column
+    split: str             # results "split" column
+    csv_path: Path
+    latest: Path
+    best: Path
+    status: Path
+    iterations: int
+    seed_code: int         # separates env-reset seeds of train and fine-tune
+
+
+def _ppo_loop(stage: _Stage, trainer: Any, evaluator: Any, ident: dict[str, Any], profile: Profile,
+              seed: int, device: str, resume_state: dict[str, Any] | None, progress: bool) -> None:
+    """Evaluate at 0, then iterate; at every boundary: evaluate, append rows, checkpoint, reset envs."""
+    from tqdm.auto import tqdm
+
+    best_mean, wall0 = -float("inf"), 0.0
+    if resume_state is not None:
+        trainer.load_state_dict(resume_state["trainer"])
+        best_mean, wall0 = float(resume_state["best_mean"]), float(resume_state["wall_s"])
+    start = trainer.iteration
+    t_start = time.perf_counter()
+
+    def wall() -> float:
+        return wall0 + time.perf_counter() - t_start
+
+    def boundary(it: int) -> None:
+        nonlocal best_mean
+        returns = evaluator.evaluate(trainer.model, trainer.obs_norm, device)  # [NB, episodes]
+        per_body = returns.mean(axis=1)
+        w = round(wall(), 3)
+        rows = [dict(task=ident["task"], method=ident["method"], seed=seed, profile=profile.name, phase=stage.phase,
+                     iteration=it, env_steps=trainer.env_steps, body=b, split=stage.split,
+                     eval_return=repr(float(per_body[b])), wall_s=w, version=hmlib.__version__)
+                for b in range(len(per_body))]
+        _append_rows(stage.csv_path, rows, RESULT_COLUMNS)
+        mean = float(per_body.mean())
+        is_best = mean > best_mean
+        best_mean = max(best_mean, mean)
+        complete = it >= stage.iterations
+        payload = dict(ident, format=CHECKPOINT_FORMAT, iteration=it, complete=complete, best_mean=best_mean,
+                       eval_mean=mean, wall_s=wall(), version=hmlib.__version__, trainer=trainer.state_dict())
+        if is_best:
+            save_checkpoint(stage.best, payload)
+        save_checkpoint(stage.latest, payload)
+        _status_write(stage.status, dict(kind=stage.kind, task=ident["task"], method=ident["method"], seed=seed,
+                                         profile=profile.name, iteration=it, iterations=stage.iterations,
+                                         complete=complete, eval_mean=mean, best_mean=best_mean, wall_s=wall()))
+        bar.set_postfix(eval=f"{mean:.3f}", best=f"{best_mean:.3f}")
+        tqdm.write(f"[{stage.kind} {ident['task']} {ident['method']} seed{seed} {profile.name}] iteration {it}: "
+                   f"mean eval return {mean:.4f} (best {best_mean:.4f}), {wall():.0f} s")
+        if not complete:
+            trainer.reset_envs(_derived_seed(seed, stage.seed_code, it))
+
+    bar = tqdm(total=stage.iterations, initial=start, desc=f"{stage.kind} {ident['task']} {ident['method']} s{seed}",
+               disable=not progress, mininterval=2.0, dynamic_ncols=True)
+    try:
+        if resume_state is None:
+            boundary(0)
+        elif start < stage.iterations:
+            trainer.reset_envs(_derived_seed(seed, stage.seed_code, start))
+        while trainer.iteration < stage.iterations:
+            trainer.iterate()
+            bar.update(1)
+            it = trainer.iteration
+            if it % profile.eval_interval == 0 or it == stage.iterations:
+                boundary(it)
+    finally:
+        bar.close()
+
+
+def _prepare_stage(stage: _Stage, ident: dict[str, Any], profile: Profile, resume: bool,
+                   overwrite: bool) -> dict[str, Any] | None:
+    """Decide fresh start vs resume; fix up the CSV accordingly; returns the resume state or None."""
+    if overwrite:
+        for p in (stage.latest, stage.best, stage.status):
+            p.unlink(missing_ok=True)
+    if stage.latest.exists():
+        if not resume:
+            raise ValueError(f"{stage.latest} exists (a {stage.kind} run of this profile was started): pass "
+                             "--resume to continue it or --overwrite to start over")
+        state = load_checkpoint(stage.latest)
+        _check_identity(state, ident, stage.latest)
+        _keep_rows(stage.csv_path, profile.name, int(state["iteration"]))
+        return state
+    _keep_rows(stage.csv_path, profile.name, -1)
+    return None
+
+
+def _ident(kind: str, task: str, method: str, seed: int, profile: Profile, bodies: Sequence[np.ndarray]) -> dict:
+    return dict(kind=kind, task=task, method=method, seed=int(seed), profile=profile.name,
+                config=profile.to_dict(), bodies=_bodies_tensor(bodies))
+
+
+def _with_iterations(prof: Profile, iterations: int | None) -> Profile:
+    """The profile with ``iterations`` training iterations (recorded in the checkpoint's config)."""
+    if iterations is None:
+        return prof
+    if int(iterations) < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
+    return dataclasses.replace(prof, iterations=int(iterations))
+
+
+def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_dir: str | Path = "results",
+          checkpoint_dir: str | Path = "checkpoints", resume: bool = False, overwrite: bool = False,
+          threads: int | None = None, device: str = "cpu", arch: str = "cpu", progress: bool = True,
+          iterations: int | None = None) -> Path:
+    """Train one (task, method, seed) run at ``profile``; returns the results CSV path.
+
+    ``iterations`` overrides the profile's training length (it becomes part of the run's config)."""
+    from hmlib.ppo import PPOTrainer
+
+    prof = _with_iterations(validate(task, method, seed, profile), iterations)
+    n_threads = _setup_threads(threads, prof)
+    ck = checkpoint_path(checkpoint_dir, prof.name, task, method, seed)
+    stage = _Stage("train", "train", "train", result_path(results_dir, "train", task, method, seed),
+                   ck / "latest.pt", ck / "best.pt", ck / "train.json", prof.iterations, 1)
+    st = read_status(stage.status)
+    if resume and st and st.get("complete") and stage.latest.exists():
+        _check_identity(load_checkpoint(stage.latest), _ident("train", task, method, seed, prof,
+                                                              robot_bodies(task, "train", prof.n_train_bodies)),
+                        stage.latest)
+        print(f"train {task} {method} seed{seed} ({prof.name}) is complete: nothing to do")
+        return stage.csv_path
+    bodies = robot_bodies(task, "train", prof.n_train_bodies)
+    ident = _ident("train", task, method, seed, prof, bodies)
+    state = _prepare_stage(stage, ident, prof, resume, overwrite)
+    _seed_everything(seed)
+    env = make_vecenv(task, bodies, prof.ppo.n_envs, seed, n_threads, arch)
+    model = build_model(method, env.global_dim, prof.model_overrides).to(device)
+    trainer = PPOTrainer(env, model, bodies, prof.ppo, seed=seed, total_iterations=prof.iterations, device=device)
+    evaluator = _make_evaluator(task, bodies, prof, n_threads, arch)
+    _ppo_loop(stage, trainer, evaluator, ident, prof, seed, device, state, progress)
+    return stage.csv_path
+
+
+def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", results_dir: str | Path = "results",
+             checkpoint_dir: str | Path = "checkpoints", resume: bool = False, overwrite: bool = False,
+             source: str = "latest", threads: int | None = None, device: str = "cpu", arch: str = "cpu",
+             progress: bool = True, iterations: int | None = None) -> Path:
+    """Zero-shot + fine-tuning of a complete training run on the unseen bodies; returns the CSV path.
+
+    ``source``: "latest" (the final weights, default) or "best" (best mean training evaluation).
+    Observation statistics come from training and stay frozen; the optimiser and the reward scalers
+    start fresh. ``iterations``: the training run's override, if it had one."""
+    from hmlib.ppo import ObsNormalizer, PPOTrainer
+
+    prof = _with_iterations(validate(task, method, seed, profile), iterations)
+    if source not in ("latest", "best"):
+        raise ValueError(f"source must be 'latest' or 'best', got {source!r}")
+    n_threads = _setup_threads(threads, prof)
+    ck = checkpoint_path(checkpoint_dir, prof.name, task, method, seed)
+    stage = _Stage("finetune", "finetune", "unseen", result_path(results_dir, "transfer", task, method, seed),
+                   ck / "finetune_latest.pt", ck / "finetune_best.pt", ck / "finetune.json",
+                   prof.finetune_iterations, 2)
+    train_status = read_status(ck / "train.json")
+    src = ck / f"{source}.pt"
+    if not src.exists() or not (train_status or {}).get("complete"):
+        raise ValueError(f"transfer needs a complete training run: {ck} has none (run `python -m hmlib train "
+                         f"--task {task} --method {method} --seed {seed} --profile {prof.name}` first)")
+    st = read_status(stage.status)
+    if resume and st and st.get("complete") and stage.latest.exists():
+        print(f"transfer {task} {method} seed{seed} ({prof.name}) is complete: nothing to do")
+        return stage.csv_path
+    trained = load_checkpoint(src)
+    _check_identity(trained, _ident("train", task, method, seed, prof,
+                                    robot_bodies(task, "train", prof.n_train_bodies)), src)
+    bodies = robot_bodies(task, "unseen", prof.n_unseen_bodies)
+    ident = _ident("finetune", task, method, seed, prof, bodies)
+    ident["source"] = source
+    state = _prepare_stage(stage, ident, prof, resume, overwrite)
+    ft_seed = _derived_seed(seed, 2)
+    _seed_everything(ft_seed % (2 ** 31))
+    copies = prof.finetune_n_envs or prof.ppo.n_envs
+    env = make_vecenv(task, bodies, copies, ft_seed % (2 ** 31), n_threads, arch)
+    model = build_model(method, env.global_dim, prof.model_overrides).to(device)
+    model.load_state_dict(trained["trainer"]["model"])
+    obs_norm = ObsNormalizer(env.global_dim)
+    obs_norm.load_state_dict(trained["trainer"]["obs_norm"])
+    trainer = PPOTrainer(env, model, bodies, prof.ppo, seed=ft_seed, obs_norm=obs_norm, freeze_obs=True,
+                         total_iterations=prof.finetune_iterations, device=device)
+    evaluator = _make_evaluator(task, bodies, prof, n_threads, arch)
+    _ppo_loop(stage, trainer, evaluator, ident, prof, seed, device, state, progress)
+    return stage.csv_path
+
+
+# ----------------------------------------------------------------------------- attention
+
+
+def stable_rank(a: Any) -> float:
+    """sr(A) = ||A||_F^2 / ||A||_2^2 = sum(sigma_i^2) / sigma_max^2 of a 2-D matrix (0 if A = 0)."""
+    import torch
+
+    a = torch.as_tensor(a, dtype=torch.float64)
+    s = torch.linalg.svdvals(a)
+    if float(s[0]) == 0.0:
+        return 0.0
+    return float((s ** 2).sum() / s[0] ** 2)
+
+
+def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, profile: str = "cpu",
+              results_dir: str | Path = "results", checkpoint_dir: str | Path = "checkpoints", body: int = 0,
+              split: str = "train", layer: int = -1, net: str = "actor", source: str = "best",
+              max_steps: int | None = None, threads: int | None = None, arch: str = "cpu",
+              iterations: int | None = None) -> Path:
+    """Deterministic rollout of a trained policy on one body with per-step attention; returns the CSV.
+
+    CSV rows (:data:`ATTENTION_COLUMNS`) per step; NPZ alongside with ``attention`` [T, 25, 25]
+    (heads averaged), ``stable_rank`` [T], ``reward`` [T], ``body`` [5, 5], ``robot_pos`` [T, 2, n]
+    (robot point positions when the VecEnv exposes them, else the cell corners from the node
+    observation plus nothing: [T, 2, 4 * n_cells] relative to the COM), ``peak_step``, ``valley_step``
+    (argmax / argmin of the stable rank), ``layer``, ``net``."""
+    import torch
+
+    prof = _with_iterations(validate(task, method, seed, profile), iterations)
+    if split not in ("train", "unseen"):
+        raise ValueError(f"split must be 'train' or 'unseen', got {split!r}")
+    if net not in ("actor", "critic"):
+        raise ValueError(f"net must be 'actor' or 'critic', got {net!r}")
+    if source not in ("latest", "best"):
+        raise ValueError(f"source must be 'latest' or 'best', got {source!r}")
+    n_threads = _setup_threads(threads, prof)
+    ck = checkpoint_path(checkpoint_dir, prof.name, task, method, seed)
+    src = ck / f"{source}.pt"
+    if not src.exists():
+        raise ValueError(f"attention needs a trained run: {src} does not exist")
+    n_bodies = prof.n_train_bodies if split == "train" else prof.n_unseen_bodies
+    if not 0 <= body < n_bodies:
+        raise ValueError(f"body must be in 0..{n_bodies - 1} for split {split!r}, got {body}")
+    trained = load_checkpoint(src)
+    _check_identity(trained, _ident("train", task, method, seed, prof,
+                                    robot_bodies(task, "train", prof.n_train_bodies)), src)
+    from hmlib.ppo import ObsNormalizer, cell_masks
+
+    the_body = robot_bodies(task, split, n_bodies)[body]
+    _seed_everything(seed)
+    env = make_vecenv(task, [the_body], 1, EVAL_SEED, n_threads, arch)
+    model = build_model(method, env.global_dim, prof.model_overrides)
+    model.load_state_dict(trained["trainer"]["model"])
+    model.eval()
+    obs_norm = ObsNormalizer(env.global_dim)
+    obs_norm.load_state_dict(trained["trainer"]["obs_norm"])
+    graph = model.graphs([the_body])[torch.zeros(1, dtype=torch.long)]
+    mask = cell_masks([the_body])
+    limit = int(env.max_episode_steps)
+    steps = limit if max_steps is None else min(int(max_steps), limit)
+    if prof.eval_max_steps is not None and max_steps is None:
+        steps = min(steps, prof.eval_max_steps)
+    obs = env.reset(seed=EVAL_SEED)
+    mats, ranks, rewards, positions = [], [], [], []
+    n_layers = None
+    with torch.no_grad():
+        for _t in range(steps):
+            n, g = obs_norm.normalize(obs.nodes, obs.globals, mask)
+            maps = model.attention(n, g, graph, net=net)
+            n_layers = len(maps)
+            a = maps[layer][0].double()                    # [heads, 25, 25]
+            a = a.mean(dim=0) if a.dim() == 3 else a       # [25, 25]
+            mats.append(a.numpy())
+            ranks.append(stable_rank(a))
+            positions.append(_robot_positions(env, obs))
+            action, _, _ = model.act(n, g, graph, deterministic=True)
+            obs, reward, terminated, truncated, _ = env.step(action.numpy().astype(np.float64))
+            rewards.append(float(np.asarray(reward)[0]))
+            if bool(np.asarray(terminated)[0] or np.asarray(truncated)[0]):
+                break
+    layer_idx = layer % n_layers if n_layers else layer
+    rows = [dict(task=task, method=method, seed=seed, profile=prof.name, body=body, step=t, layer=layer_idx,
+                 stable_rank=repr(ranks[t]), reward=repr(rewards[t]), version=hmlib.__version__)
+            for t in range(len(ranks))]
+    csv_path = result_path(results_dir, "attention", task, method, seed)
+    _rewrite_rows(csv_path, rows, ATTENTION_COLUMNS)
+    sr = np.asarray(ranks)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, attention=np.stack(mats).astype(np.float32), stable_rank=sr,
+                        reward=np.asarray(rewards), body=np.asarray(the_body, dtype=np.int64),
+                        robot_pos=np.stack(positions), peak_step=int(sr.argmax()), valley_step=int(sr.argmin()),
+                        layer=layer_idx, net=net, split=split, body_index=body, profile=prof.name)
+    _atomic_write_bytes(result_path(results_dir, "attention", task, method, seed, "npz"), buf.getvalue())
+    print(f"attention {task} {method} seed{seed}: {len(ranks)} steps, layer {layer_idx} ({net}); stable rank "
+          f"peak {sr.max():.3f} at step {int(sr.argmax())}, valley {sr.min():.3f} at step {int(sr.argmin())}")
+    return csv_path
+
+
+def _robot_positions(env: Any, obs: Any) -> np.ndarray:
+    """[2, n] robot point positions of env 0 (from the env when it exposes them)."""
+    for name in ("robot_positions", "object_positions"):
+        fn = getattr(env, name, None)
+        if callable(fn):
+            try:
+                pos = fn(0) if name == "robot_positions" else fn("robot", 0)
+                return np.asarray(pos, dtype=np.float64).reshape(2, -1)
+            except TypeError:
+                continue
+    nodes = np.asarray(obs.nodes[0], dtype=np.float64)  # [25, 8]: x of 4 corners, then y
+    return np.stack([nodes[:, :4].reshape(-1), nodes[:, 4:].reshape(-1)])
+
+
+# ----------------------------------------------------------------------------- sweep
+
+
+def _stage_complete(ck: Path, name: str) -> bool:
+    st = read_status(ck / f"{name}.json")
+    return bool(st and st.get("complete"))
+
+
+def sweep(profile: str = "cpu", tasks: Sequence[str] | None = None, methods: Sequence[str] | None = None,
+          seeds: Sequence[int] | None = None, workers: int = 1, threads: int | None = None,
+          stages: Sequence[str] = ("train", "transfer", "attention"), results_dir: str | Path = "results",
+          checkpoint_dir: str | Path = "checkpoints", progress: bool = True, dry_run: bool = False) -> int:
+    """Run the grid; returns the number of failed chains (0 = all done).
+
+    A chain is train -> transfer -> attention (attention only for Pusher-v0 and HM methods) of one
+    (task, method, seed); chains run in up to ``workers`` parallel subprocess streams, each command
+    with HMLIB_THREADS / OMP_NUM_THREADS = max(1, threads // workers). Logs go next to the
+    checkpoints (``<ckpt>/<stage>.log``)."""
+    from concurrent.futures import ThreadPoolExecutor, as_completed
+
+    from tqdm.auto import tqdm
+
+    prof = get_profile(profile)
+    tasks = list(tasks or hmlib.TASKS)
+    methods = list(methods or hmlib.METHODS)
+    seeds = list(prof.seeds if seeds is None else seeds)
+    for t in tasks:
+        for m in methods:
+            for s in seeds:
+                validate(t, m, s, profile)
+    bad = [s for s in stages if s not in ("train", "transfer", "attention")]
+    if bad:
+        raise ValueError(f"unknown stage(s) {bad}; known: train, transfer, attention")
+    if int(workers) < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    total_threads = int(threads) if threads else threads_from_env(prof.threads)
+    per_run = max(1, total_threads // int(workers))
+    env = dict(os.environ, HMLIB_THREADS=str(per_run), OMP_NUM_THREADS=str(per_run),
+               MKL_NUM_THREADS=str(per_run), OPENBLAS_NUM_THREADS=str(per_run), PYTHONUNBUFFERED="1")
+    common = ["--profile", prof.name, "--results-dir", str(results_dir), "--checkpoint-dir", str(checkpoint_dir),
+              "--threads", str(per_run), "--no-progress"]
+    chains = [(t, m, s) for t in tasks for m in methods for s in seeds]
+
+    def plan(t: str, m: str, s: int) -> list[tuple[str, list[str]]]:
+        ck = checkpoint_path(checkpoint_dir, prof.name, t, m, s)
+        cmds = []
+        base = ["--task", t, "--method", m, "--seed", str(s)] + common
+        if "train" in stages and not _stage_complete(ck, "train"):
+            cmds.append(("train", ["train"] + base + ["--resume"]))
+        if "transfer" in stages and not _stage_complete(ck, "finetune"):
+            cmds.append(("transfer", ["transfer"] + base + ["--resume"]))
+        if "attention" in stages and t == "Pusher-v0" and m in HM_METHODS \
+                and not result_path(results_dir, "attention", t, m, s, "npz").exists():
+            cmds.append(("attention", ["attention"] + base))
+        return cmds
+
+    def run_chain(t: str, m: str, s: int) -> tuple[tuple[str, str, int], str | None]:
+        ck = checkpoint_path(checkpoint_dir, prof.name, t, m, s)
+        ck.mkdir(parents=True, exist_ok=True)
+        for name, cmd in plan(t, m, s):
+            with open(ck / f"{name}.log", "a") as log:
+                log.write(f"\n$ python -m hmlib {' '.join(cmd)}\n")
+                log.flush()
+                rc = subprocess.call([sys.executable, "-m", "hmlib"] + cmd, stdout=log, stderr=subprocess.STDOUT,
+                                     env=env)
+            if rc != 0:
+                return (t, m, s), f"{name} failed (exit {rc}); see {ck / (name + '.log')}"
+        return (t, m, s), None
+
+    todo = [c for c in chains if plan(*c)]
+    print(f"sweep {prof.name}: {len(chains)} chains, {len(chains) - len(todo)} complete, {len(todo)} to run, "
+          f"{workers} worker(s) x {per_run} thread(s)")
+    if dry_run:
+        for c in todo:
+            for name, cmd in plan(*c):
+                print("  python -m hmlib " + " ".join(cmd))
+        return 0
+    failures: list[str] = []
+    with ThreadPoolExecutor(max_workers=int(workers)) as pool, \
+            tqdm(total=len(todo), desc=f"sweep {prof.name}", disable=not progress) as bar:
+        futures = [pool.submit(run_chain, *c) for c in todo]
+        for fut in as_completed(futures):
+            (t, m, s), err = fut.result()
+            bar.update(1)
+            if err:
+                failures.append(f"{t} {m} seed{s}: {err}")
+                tqdm.write(f"FAILED {t} {m} seed{s}: {err}")
+            else:
+                tqdm.write(f"done {t} {m} seed{s}")
+    for f in failures:
+        print("FAILED", f, file=sys.stderr)
+    return len(failures)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
+    return v
+
+
+def _pos_int(text: str) -> int:
+    v = _nonneg_int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
+    """Options of ``train`` / ``transfer`` / ``attention`` / ``sweep``."""
+    parser.add_argument("--profile", default="cpu", choices=list(PROFILES), help="protocol profile (default cpu)")
+    parser.add_argument("--results-dir", default="results", help="results root (default results/)")
+    parser.add_argument("--checkpoint-dir", default="checkpoints", help="checkpoint root (default checkpoints/)")
+    parser.add_argument("--threads", type=_pos_int, default=None,
+                        help="torch/Taichi threads per run (default env HMLIB_THREADS or 2)")
+    parser.add_argument("--arch", default="cpu", choices=["cpu", "cuda"], help="simulator backend")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    if command == "sweep":
+        parser.add_argument("--tasks", nargs="+", default=None, choices=list(hmlib.TASKS), help="default: all 5")
+        parser.add_argument("--methods", nargs="+", default=None, choices=list(KNOWN_METHODS),
+                            help="default: " + " ".join(hmlib.METHODS))
+        parser.add_argument("--seeds", nargs="+", type=_nonneg_int, default=None, help="default: the profile's")
+        parser.add_argument("--workers", type=_pos_int, default=1, help="parallel runs (threads are split)")
+        parser.add_argument("--stages", nargs="+", default=["train", "transfer", "attention"],
+                            choices=["train", "transfer", "attention"])
+        parser.add_argument("--dry-run", action="store_true", help="print the commands that would run")
+        return
+    parser.add_argument("--task", required=command != "attention", default="Pusher-v0" if command == "attention"
+                        else None, choices=list(hmlib.TASKS))
+    parser.add_argument("--method", required=command != "attention", default="hm-d" if command == "attention"
+                        else None, choices=list(KNOWN_METHODS))
+    parser.add_argument("--seed", type=_nonneg_int, default=0, help="run seed (>= 0)")
+    parser.add_argument("--iterations", type=_pos_int, default=None,
+                        help="override the profile's training iterations (part of the run's config)")
+    if command in ("train", "transfer"):
+        parser.add_argument("--resume", action="store_true",
+                            help="continue from the latest checkpoint if there is one (a complete run is skipped)")
+        parser.add_argument("--overwrite", action="store_true", help="discard this profile's checkpoint and rows")
+        parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    if command == "transfer":
+        parser.add_argument("--source", default="latest", choices=["latest", "best"],
+                            help="trained weights to transfer (default latest = final)")
+    if command == "attention":
+        parser.add_argument("--body", type=_nonneg_int, default=0, help="body index in the split (default 0)")
+        parser.add_argument("--split", default="train", choices=["train", "unseen"])
+        parser.add_argument("--layer", type=int, default=-1, help="layer index (default -1 = last)")
+        parser.add_argument("--net", default="actor", choices=["actor", "critic"])
+        parser.add_argument("--source", default="best", choices=["latest", "best"])
+        parser.add_argument("--max-steps", type=_pos_int, default=None)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Dispatch a parsed command; ValueError -> message on stderr, exit 2."""
+    cmd = getattr(args, "_command", None) or args.command
+    common = dict(profile=args.profile, results_dir=args.results_dir, checkpoint_dir=args.checkpoint_dir,
+                  threads=args.threads, arch=args.arch, iterations=getattr(args, "iterations", None))
+    try:
+        if cmd == "train":
+            train(args.task, args.method, args.seed, resume=args.resume, overwrite=args.overwrite,
+                  device=args.device, progress=not args.no_progress, **common)
+        elif cmd == "transfer":
+            transfer(args.task, args.method, args.seed, resume=args.resume, overwrite=args.overwrite,
+                     source=args.source, device=args.device, progress=not args.no_progress, **common)
+        elif cmd == "attention":
+            attention(args.task, args.method, args.seed, body=args.body, split=args.split, layer=args.layer,
+                      net=args.net, source=args.source, max_steps=args.max_steps, **common)
+        elif cmd == "sweep":
+            common.pop("arch")
+            common.pop("iterations")
+            failed = sweep(tasks=args.tasks, methods=args.methods, seeds=args.seeds, workers=args.workers,
+                           stages=args.stages, progress=not args.no_progress, dry_run=args.dry_run, **common)
+            return 1 if failed else 0
+        else:
+            raise ValueError(f"unknown command {cmd!r}")
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _iter_rows(paths: Iterable[Path]) -> Iterable[dict[str, str]]:  # pragma: no cover - notebooks helper
+    for p in paths:
+        yield from read_rows(p)

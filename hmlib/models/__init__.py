@@ -1,0 +1,62 @@
+"""The controllers: ``build(method, global_dim, **overrides) -> ActorCritic``.
+
+Methods: hm-n, hm-d, hm-nd (HeteroMorpheus with edge types by node types, by direction, by both),
+amorpheus, metamorph. Overrides go to the network (e.g. ``dropout=0.1``, ``n_layers=1``) except
+the graph options ``neighbourhood`` (4 or 8) and ``convention`` ("empty-source" default,
+"empty-target" = the original code's), which HM methods take.
+"""
+from __future__ import annotations
+
+import inspect
+from typing import Any
+
+from hmlib.models.graph import GraphBatch, RelationLayout, make_graph_batch, relation_layout
+from hmlib.models.hgt import HeteroMorpheus
+from hmlib.models.policy import ActorCritic
+from hmlib.models.transformer import TransformerNet, amorpheus, metamorph
+
+HM_KINDS = {"hm-n": "n", "hm-d": "d", "hm-nd": "nd"}
+METHODS: tuple[str, ...] = ("hm-d", "hm-n", "hm-nd", "amorpheus", "metamorph")
+_GRAPH_KEYS = ("neighbourhood", "convention")
+
+__all__ = ["ActorCritic", "GraphBatch", "METHODS", "build", "make_graph_batch", "relation_layout",
+           "RelationLayout", "n_params"]
+
+
+def _allowed(fn: Any) -> set[str]:
+    return {p for p in inspect.signature(fn).parameters if p not in ("self", "global_dim", "layout")}
+
+
+def build(method: str, global_dim: int, **overrides: Any) -> ActorCritic:
+    """The actor-critic of ``method`` for ``global_dim`` global features (ValueError on an unknown
+    method, a bad global_dim or an unknown override)."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
+    if not isinstance(global_dim, int) or global_dim < 1:
+        raise ValueError(f"global_dim must be a positive int, got {global_dim!r}")
+    graph = {k: overrides.pop(k) for k in _GRAPH_KEYS if k in overrides}
+    if method in HM_KINDS:
+        allowed = _allowed(HeteroMorpheus.__init__)
+        bad = sorted(set(overrides) - allowed)
+        if bad:
+            raise ValueError(f"unknown option(s) {bad} for {method}; known: {sorted(allowed | set(_GRAPH_KEYS))}")
+        layout = relation_layout(HM_KINDS[method], graph.get("neighbourhood", 4),
+                                 graph.get("convention", "empty-source"))
+        node_dim = overrides.get("node_dim", 8)
+        return ActorCritic(method, lambda: HeteroMorpheus(global_dim, layout, **overrides), global_dim,
+                           node_dim=node_dim, layout=layout, neighbourhood=layout.neighbourhood,
+                           convention=layout.convention)
+    if graph:
+        raise ValueError(f"{method} takes no graph options {sorted(graph)}")
+    allowed = _allowed(TransformerNet.__init__)
+    bad = sorted(set(overrides) - allowed)
+    if bad:
+        raise ValueError(f"unknown option(s) {bad} for {method}; known: {sorted(allowed)}")
+    fn = amorpheus if method == "amorpheus" else metamorph
+    return ActorCritic(method, lambda: fn(global_dim, **overrides), global_dim,
+                       node_dim=overrides.get("node_dim", 8))
+
+
+def n_params(method: str, global_dim: int = 2, **overrides: Any) -> int:
+    """Parameters of the actor + critic of ``method``."""
+    return build(method, global_dim, **overrides).n_params()

@@ -1,0 +1,133 @@
+"""The two Transformer baselines: Amorpheus and MetaMorph (original-code.md §3, cleaned up).
+
+Both use pre-LayerNorm residual blocks (LN -> multi-head self-attention -> residual;
+LN -> Linear(d, ff) -> ReLU -> Linear(ff, d) -> residual) over the 25 cells, with dropout 0 by
+default. The input embedding is Linear(in -> d) with weights uniform +-0.1 times sqrt(d), as in
+the original code.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from hmlib import morphology as M
+from hmlib.models.common import Decoder, mlp
+from hmlib.models.graph import CELLS, GraphBatch
+
+
+class Block(nn.Module):
+    """Pre-LN Transformer block. x: [B, C, d]; mask: additive [B, 1, 1, C] (or None)."""
+
+    def __init__(self, d_model: int, heads: int, ff: int, dropout: float = 0.0):
+        super().__init__()
+        if d_model % heads:
+            raise ValueError(f"d_model {d_model} is not divisible by heads {heads}")
+        self.h, self.dk = heads, d_model // heads
+        self.ln1, self.ln2 = nn.LayerNorm(d_model), nn.LayerNorm(d_model)
+        self.qkv = nn.Linear(d_model, 3 * d_model)
+        self.proj = nn.Linear(d_model, d_model)
+        self.ff = nn.Sequential(nn.Linear(d_model, ff), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ff, d_model))
+        self.drop = nn.Dropout(dropout)
+        self.p = dropout
+        nn.init.xavier_uniform_(self.qkv.weight)
+        nn.init.zeros_(self.qkv.bias)
+        nn.init.zeros_(self.proj.bias)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None, return_attn: bool = False
+                ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        b, c, d = x.shape
+        q, k, v = self.qkv(self.ln1(x)).view(b, c, 3, self.h, self.dk).permute(2, 0, 3, 1, 4)  # [B,h,C,dk]
+        if return_attn:
+            s = (q @ k.transpose(-1, -2)) * (1.0 / math.sqrt(self.dk))
+            if mask is not None:
+                s = s + mask
+            attn = torch.softmax(s, -1)
+            o = F.dropout(attn, self.p, self.training) @ v
+        else:
+            attn = None
+            o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask,
+                                               dropout_p=self.p if self.training else 0.0)
+        x = x + self.drop(self.proj(o.transpose(1, 2).reshape(b, c, d)))
+        x = x + self.drop(self.ff(self.ln2(x)))
+        return x, attn
+
+
+def _embed(d_in: int, d_model: int) -> nn.Linear:
+    lin = nn.Linear(d_in, d_model)
+    nn.init.uniform_(lin.weight, -0.1, 0.1)
+    nn.init.zeros_(lin.bias)
+    return lin
+
+
+class TransformerNet(nn.Module):
+    """Shared body of both baselines; per-cell scalar output [B, C].
+
+    global_mode "input": globals appended to every cell's input (Amorpheus);
+    "decoder": MLP_g(globals) joined before the decoder (MetaMorph)."""
+
+    def __init__(self, global_dim: int, node_dim: int = 8, d_model: int = 128, heads: int = 2,
+                 n_layers: int = 3, ff: int = 256, dropout: float = 0.0, global_mode: str = "input",
+                 pos_embedding: bool = False, pos_std: float = 0.02, mask_empty: bool = False,
+                 final_norm: bool = True, global_hidden: tuple[int, ...] = (64, 64),
+                 decoder_hidden: tuple[int, ...] = (), type_embedding: bool = False):
+        super().__init__()
+        if global_mode not in ("input", "decoder"):
+            raise ValueError(f"global_mode must be 'input' or 'decoder', got {global_mode!r}")
+        self.global_mode, self.mask_empty, self.scale = global_mode, mask_empty, math.sqrt(d_model)
+        self.embed = _embed(node_dim + (global_dim if global_mode == "input" else 0), d_model)
+        self.pos = nn.Parameter(torch.randn(CELLS, d_model) * pos_std) if pos_embedding else None
+        self.types = nn.Embedding(M.N_TYPES, d_model) if type_embedding else None
+        if self.types is not None:
+            nn.init.normal_(self.types.weight, 0.0, 0.02)
+        self.drop = nn.Dropout(dropout)
+        self.layers = nn.ModuleList(Block(d_model, heads, ff, dropout) for _ in range(n_layers))
+        self.norm = nn.LayerNorm(d_model) if final_norm else None
+        if global_mode == "decoder":
+            self.glob = mlp([global_dim, *global_hidden], final_act=True)
+            self.decoder = Decoder(d_model + global_hidden[-1], decoder_hidden)
+        else:
+            self.glob = None
+            self.decoder = Decoder(d_model, decoder_hidden)
+
+    def forward(self, nodes: torch.Tensor, globals_: torch.Tensor, g: GraphBatch,
+                return_attn: bool = False) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        b, c, _ = nodes.shape
+        inp = nodes
+        if self.global_mode == "input":
+            inp = torch.cat([nodes, globals_.unsqueeze(1).expand(-1, c, -1)], -1)
+        x = self.embed(inp) * self.scale
+        if self.pos is not None:
+            x = x + self.pos
+        if self.types is not None:
+            x = x + self.types(g.types)
+        x = self.drop(x)
+        mask = g.key_padding(x.dtype) if self.mask_empty else None
+        attn = []
+        for layer in self.layers:
+            x, a = layer(x, mask, return_attn)
+            if return_attn:
+                attn.append(a)
+        if self.norm is not None:
+            x = self.norm(x)
+        return self.decoder(x, self.glob(globals_) if self.glob is not None else None), attn
+
+
+def amorpheus(global_dim: int, **kw) -> TransformerNet:
+    """Amorpheus: embed 128, 3 layers, 2 heads, ff 256, globals appended to the node input, final
+    LayerNorm, decoder Linear(128 -> 1); no position embedding, no mask (configurable)."""
+    cfg = dict(d_model=128, heads=2, n_layers=3, ff=256, global_mode="input", pos_embedding=False,
+               mask_empty=False, final_norm=True, decoder_hidden=())
+    cfg.update(kw)
+    return TransformerNet(global_dim, **cfg)
+
+
+def metamorph(global_dim: int, **kw) -> TransformerNet:
+    """MetaMorph: embed 128, 5 layers, 1 head, ff 1024, learnt position embedding, key-padding
+    mask on empty cells, no final norm, MLP_g [G -> 64 -> 64] before the decoder [192 -> 64 -> 1]."""
+    cfg = dict(d_model=128, heads=1, n_layers=5, ff=1024, global_mode="decoder", pos_embedding=True,
+               mask_empty=True, final_norm=False, decoder_hidden=(64,))
+    cfg.update(kw)
+    return TransformerNet(global_dim, **cfg)

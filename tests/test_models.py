@@ -1,0 +1,338 @@
+"""The controllers: locality of message passing, type-specific weights, masks, batching, registry."""
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from hmlib import morphology as M
+from hmlib.models import METHODS, build, relation_layout
+from hmlib.models.common import TypedLinear, split_sorted
+
+torch.set_num_threads(1)
+HM = ("hm-d", "hm-n", "hm-nd")
+
+
+def _bodies():
+    a = np.array([[0, 3, 0, 0, 0],
+                  [1, 2, 4, 0, 0],
+                  [0, 2, 0, 0, 0],
+                  [0, 3, 3, 1, 0],
+                  [0, 0, 0, 4, 0]])
+    b = np.array([[4, 4, 4, 4, 4],
+                  [2, 0, 0, 0, 1],
+                  [2, 0, 3, 0, 1],
+                  [2, 2, 3, 1, 1],
+                  [0, 0, 0, 0, 0]])
+    c = np.full((5, 5), 3)
+    c[0, 0], c[4, 4], c[2, 2] = 0, 1, 2
+    chain = np.zeros((5, 5), int)
+    chain[2] = [3, 1, 2, 2, 4]
+    return [a, b, c, chain]
+
+
+def _inputs(n, g_dim=2, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    return torch.randn(n, 25, 8, generator=gen), torch.randn(n, g_dim, generator=gen)
+
+
+def _model(method, seed=0, **kw):
+    torch.manual_seed(seed)
+    return build(method, 2, **kw).double()
+
+
+def _jacobian_support(net, nodes, globals_, graph):
+    """[25, 25] bool: output of cell t depends on the features of cell s (sample 0)."""
+    nodes = nodes[:1].clone().requires_grad_(True)
+    out, _ = net(nodes, globals_[:1], graph[:1])
+    sup = np.zeros((25, 25), bool)
+    for t in range(25):
+        (gr,) = torch.autograd.grad(out[0, t], nodes, retain_graph=True)
+        sup[t] = (gr[0].abs().sum(-1) > 0).numpy()
+    return sup
+
+
+@pytest.mark.parametrize("method", HM)
+@pytest.mark.parametrize("layers", [1, 2, 3])
+def test_output_depends_only_on_cells_within_L_hops(method, layers):
+    ac = _model(method, n_layers=layers)
+    bodies = _bodies()
+    for bi in (0, 1, 3):
+        graph = ac.graphs([bodies[bi]])
+        nodes, glob = _inputs(1)
+        sup = _jacobian_support(ac.actor, nodes.double(), glob.double(), graph)
+        dist = M.hop_distances(M.body_graph(bodies[bi]))
+        allowed = dist <= layers
+        tgt = M.body_graph(bodies[bi]).targets
+        assert not (sup & ~allowed).any(), f"body {bi}: dependence beyond {layers} hops"
+        # and the dependence is really there for every updated cell (cannot pass by accident)
+        assert (sup[tgt] == allowed[tgt]).all()
+        # empty cells are never updated: they depend on their own features only
+        for t in np.nonzero(~tgt)[0]:
+            assert sup[t].sum() == 1 and sup[t, t]
+
+
+def test_one_layer_target_hears_exactly_its_4_neighbours():
+    ac = _model("hm-d", n_layers=1)
+    body = _bodies()[0]
+    graph = ac.graphs([body])
+    nodes, glob = _inputs(1)
+    sup = _jacobian_support(ac.actor, nodes.double(), glob.double(), graph)
+    g = M.body_graph(body)
+    expect = g.adj | np.eye(25, dtype=bool)
+    assert (sup[g.targets] == expect[g.targets]).all()
+    assert not sup[6, 0]           # diagonal cell is not heard
+
+
+def test_eight_neighbourhood_hears_diagonals():
+    ac = _model("hm-d", n_layers=1, neighbourhood=8)
+    body = _bodies()[0]
+    sup = _jacobian_support(ac.actor, *[t.double() for t in _inputs(1)], ac.graphs([body]))
+    assert sup[6, 0] and sup[6, 12]
+
+
+def _reference_layer(layer, x, body, kind, convention="empty-source"):
+    """Slow per-node HGT layer from the formula and morphology's global edge tables. x: [25, d]."""
+    g = M.body_graph(body, convention=convention)
+    table = g.edges(kind)
+    h, dk = layer.h, layer.dk
+    out = x.clone()
+    for t in range(25):
+        if not g.targets[t]:
+            continue
+        tt = int(g.types[t])
+        w, b = layer.q.weight[layer.q.row[tt]], layer.q.bias[layer.q.row[tt]]
+        q = (x[t] @ w + b).view(h, dk)
+        srcs = np.nonzero(g.adj[t])[0]
+        if len(srcs) == 0:
+            continue
+        ks, ms = [], []
+        for s in srcs:
+            ts = int(g.types[s])
+            kv = x[s] @ layer.kv.weight[layer.kv.row[ts]] + layer.kv.bias[layer.kv.row[ts]]
+            k, v = kv[:layer.d].view(h, dk), kv[layer.d:].view(h, dk)
+            e = layer.msg[int(table[t, s])]       # [he, dk, dk]
+            ks.append(k)
+            ms.append(torch.stack([v[i] @ e[min(i, e.shape[0] - 1)] for i in range(h)]))
+        ks, ms = torch.stack(ks), torch.stack(ms)   # [n, h, dk]
+        alpha = torch.softmax((ks * q).sum(-1) / math.sqrt(dk), 0)  # [n, h]
+        agg = (alpha.unsqueeze(-1) * ms).sum(0).reshape(-1)
+        ra = layer.out.row[tt]
+        out[t] = x[t] + F.gelu(agg) @ layer.out.weight[ra] + layer.out.bias[ra]
+    return out
+
+
+@pytest.mark.parametrize("method,conv,per_head", [("hm-d", "empty-source", False), ("hm-n", "empty-source", False),
+                                                  ("hm-nd", "empty-source", True), ("hm-n", "empty-target", False),
+                                                  ("hm-nd", "empty-target", False)])
+def test_batched_layer_equals_per_node_reference(method, conv, per_head):
+    ac = _model(method, convention=conv, per_head_messages=per_head)
+    layer = ac.actor.layers[0]
+    bodies = _bodies()
+    graph = ac.graphs(bodies)
+    x = torch.randn(len(bodies), 25, 128, dtype=torch.float64)
+    y, attn = layer(x, graph, return_attn=True)
+    kind = {"hm-d": "d", "hm-n": "n", "hm-nd": "nd"}[method]
+    for i, body in enumerate(bodies):
+        ref = _reference_layer(layer, x[i], body, kind, conv)
+        assert torch.allclose(y[i], ref, atol=1e-10), f"body {i}"
+    # attention: rows of cells with neighbours sum to 1, zero off the neighbourhood
+    adj = graph.adj.unsqueeze(1)
+    assert (attn[~adj.expand_as(attn)] == 0).all()
+    has = graph.adj.any(-1).unsqueeze(1).expand(-1, attn.shape[1], -1)
+    assert torch.allclose(attn.sum(-1)[has], torch.ones(()).double())
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_mixed_batch_equals_each_body_alone(method):
+    ac = _model(method)
+    bodies = _bodies()
+    graphs = ac.graphs(bodies)
+    ids = np.array([2, 0, 3, 1, 0, 2])
+    nodes, glob = _inputs(len(ids))
+    nodes, glob = nodes.double(), glob.double()
+    a, lp, v = ac.act(nodes, glob, graphs[ids], deterministic=True)
+    for row, bid in enumerate(ids):
+        a1, lp1, v1 = ac.act(nodes[row:row + 1], glob[row:row + 1], graphs[[bid]], deterministic=True)
+        assert torch.allclose(a[row], a1[0], atol=1e-10)
+        assert torch.allclose(lp[row], lp1[0], atol=1e-10)
+        assert torch.allclose(v[row], v1[0], atol=1e-10)
+
+
+def _change_type_weights(mod, tau):
+    # random, not constant: a constant shift would vanish in the LayerNorm
+    gen = torch.Generator().manual_seed(tau)
+    with torch.no_grad():
+        r = mod.row[tau]
+        mod.weight[r] += 0.5 * torch.randn(mod.weight[r].shape, generator=gen, dtype=mod.weight.dtype)
+        mod.bias[r] += 0.5 * torch.randn(mod.bias[r].shape, generator=gen, dtype=mod.bias.dtype)
+
+
+@pytest.mark.parametrize("method", HM)
+def test_output_map_of_a_type_changes_only_cells_of_that_type(method):
+    ac = _model(method, n_layers=1)
+    bodies = _bodies()
+    graph = ac.graphs(bodies)
+    nodes, glob = _inputs(len(bodies))
+    nodes, glob = nodes.double(), glob.double()
+    before, _ = ac.actor(nodes, glob, graph)
+    types = graph.types
+    for tau in (1, 2, 3, 4):
+        model = _model(method, n_layers=1)
+        _change_type_weights(model.actor.layers[-1].out, tau)
+        after, _ = model.actor(nodes, glob, graph)
+        changed = (after - before).abs() > 1e-12
+        assert (changed == (types == tau)).all(), f"type {tau}"
+
+
+@pytest.mark.parametrize("method", HM)
+def test_input_encoder_of_a_type_reaches_only_that_type_and_its_neighbours(method):
+    ac = _model(method, n_layers=1)
+    bodies = _bodies()
+    graph = ac.graphs(bodies)
+    nodes, glob = _inputs(len(bodies))
+    nodes, glob = nodes.double(), glob.double()
+    before, _ = ac.actor(nodes, glob, graph)
+    for tau in range(5):
+        model = _model(method, n_layers=1)
+        _change_type_weights(model.actor.encoder, tau)
+        after, _ = model.actor(nodes, glob, graph)
+        changed = ((after - before).abs() > 1e-12).numpy()
+        is_tau = (graph.types == tau).numpy()
+        hears_tau = (graph.adj.numpy() & is_tau[:, None, :]).any(-1)
+        assert (changed[is_tau]).all()
+        assert not changed[~is_tau & ~hears_tau].any()
+        assert changed[hears_tau & graph.targets.numpy()].all()
+
+
+def test_empty_cells_never_updated_and_never_act():
+    ac = _model("hm-n")
+    bodies = _bodies()
+    graph = ac.graphs(bodies)
+    nodes, glob = _inputs(len(bodies))
+    nodes, glob = nodes.double(), glob.double()
+    _, _, states = ac.actor.encode(nodes, graph, return_states=True)
+    empty = ~graph.node_mask
+    for s in states[1:]:
+        assert torch.equal(s[empty], states[0][empty])
+    assert not torch.equal(states[-1][~empty], states[0][~empty])
+    for method in METHODS:
+        m = _model(method)
+        g = m.graphs(bodies)
+        for det in (True, False):
+            a, lp, _ = m.act(nodes, glob, g, deterministic=det)
+            assert (a[~g.act_mask] == 0).all()
+            assert (a[g.act_mask] != 0).all()
+        # log-prob ignores non-actuator entries; value ignores empty cells' outputs
+        noisy = a + 5.0 * (~g.act_mask)
+        lp2, ent, v = m.evaluate_actions(nodes, glob, g, noisy)
+        assert torch.allclose(lp, lp2)
+        std = 0.9
+        expect = (-0.5 * ((a - m._mean(nodes, glob, g)) / std) ** 2 - math.log(std)
+                  - 0.5 * math.log(2 * math.pi))[g.act_mask].sum()
+        assert torch.allclose(lp.sum(), expect)
+        per_cell = 0.5 + 0.5 * math.log(2 * math.pi) + math.log(std)
+        assert torch.allclose(ent, g.act_mask.sum(-1).double() * per_cell)
+        out, _ = m.critic(nodes, glob, g)
+        mask = g.node_mask.double()
+        assert torch.allclose(v, (out * mask).sum(-1) / mask.sum(-1))
+
+
+def test_metamorph_masks_empty_keys_amorpheus_does_not():
+    body = _bodies()[0]
+    nodes, glob = [t.double() for t in _inputs(1)]
+    for method, masked in (("metamorph", True), ("amorpheus", False)):
+        m = _model(method)
+        sup = _jacobian_support(m.actor, nodes, glob, m.graphs([body]))
+        filled = body.reshape(-1) != 0
+        hears_empty = sup[np.ix_(filled, ~filled)].any()
+        assert hears_empty != masked, method
+        attn = m.attention(nodes.float().double(), glob, m.graphs([body]))
+        assert len(attn) == (5 if method == "metamorph" else 3)
+        assert attn[0].shape == ((1, 1, 25, 25) if method == "metamorph" else (1, 2, 25, 25))
+        if masked:
+            assert (attn[0][..., ~torch.as_tensor(filled)] == 0).all()
+
+
+def test_typed_linear_equals_per_row_loop():
+    torch.manual_seed(0)
+    lin = TypedLinear(8, 16, (1, 2, 4))
+    types = torch.randint(0, 5, (40,))
+    x = torch.randn(40, 8)
+    perm = torch.argsort(types, stable=True)
+    inv = torch.argsort(perm)
+    counts = torch.bincount(types, minlength=5).tolist()
+    y = lin.sorted_forward(split_sorted(x, perm, counts))[inv]
+    for i in range(40):
+        t = int(types[i])
+        ref = torch.zeros(16) if lin.row[t] < 0 else x[i] @ lin.weight[lin.row[t]] + lin.bias[lin.row[t]]
+        assert torch.allclose(y[i], ref, atol=1e-6)
+
+
+def test_relation_layouts():
+    d = relation_layout("d")
+    assert d.shared and d.n_local == 4 and d.n_global == 4
+    n = relation_layout("n")
+    assert not n.shared and n.n_local == 5 and n.n_global == 20
+    nd = relation_layout("nd", 8)
+    assert nd.n_local == 40 and nd.n_global == 160
+    assert (relation_layout("n", convention="empty-target").groups[0] >= 0).all()
+
+
+def test_registry_and_shapes_are_checked():
+    with pytest.raises(ValueError, match="hm-d"):
+        build("hm-x", 2)
+    with pytest.raises(ValueError, match="unknown option"):
+        build("hm-d", 2, nope=1)
+    with pytest.raises(ValueError, match="graph options"):
+        build("metamorph", 2, neighbourhood=8)
+    with pytest.raises(ValueError, match="global_dim"):
+        build("hm-n", 0)
+    with pytest.raises(ValueError, match="neighbourhood"):
+        build("hm-n", 2, neighbourhood=5)
+    ac = build("hm-d", 6)
+    g = ac.graphs(_bodies())
+    nodes, glob = _inputs(4, 6)
+    with pytest.raises(ValueError, match="globals"):
+        ac.value(nodes, glob[:, :2], g)
+    with pytest.raises(ValueError, match="nodes"):
+        ac.value(nodes[:, :, :7], glob, g)
+    with pytest.raises(ValueError, match="graph"):
+        ac.value(nodes, glob, g[[0, 1]])
+    with pytest.raises(ValueError):
+        ac.graphs([np.zeros((5, 5), int)])
+    with pytest.raises(ValueError):
+        ac.graphs([np.ones((4, 4), int) * 3])
+
+
+def test_same_seed_same_model_dropout_off_by_default():
+    a, b = _model("hm-n", seed=3), _model("hm-n", seed=3)
+    for pa, pb in zip(a.parameters(), b.parameters()):
+        assert torch.equal(pa, pb)
+    nodes, glob = [t.double() for t in _inputs(4)]
+    g = a.graphs(_bodies())
+    a.train()
+    assert torch.equal(a.value(nodes, glob, g), a.value(nodes, glob, g))
+
+
+def test_parameter_counts_of_baselines_match_the_original():
+    # original-code.md §2.5 (G = 2): the baselines are unchanged in size
+    assert build("amorpheus", 2).n_params() == 798_466
+    assert build("metamorph", 2).n_params() == 3_340_802
+    # HM: K, V for 5 source types, Q and output map only for the 4 target types (empties are never
+    # updated), so two 128x128 maps + biases per layer fewer than the original's 5 x 4
+    per_layer_saving = 2 * (128 * 128 + 128)
+    assert build("hm-d", 2).n_params() == 2_131_714 - 2 * 3 * per_layer_saving
+    assert build("hm-n", 2).n_params() == 2_524_930 - 2 * 3 * per_layer_saving
+
+
+def test_gradients_reach_every_parameter():
+    for method in METHODS:
+        m = build(method, 2)
+        g = m.graphs(_bodies())
+        nodes, glob = _inputs(4)
+        lp, _, v = m.evaluate_actions(nodes, glob, g, torch.randn(4, 25))
+        (lp.sum() + v.sum()).backward()
+        missing = [n for n, p in m.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+        assert not missing, f"{method}: no gradient for {missing}"

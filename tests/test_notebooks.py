@@ -1,0 +1,134 @@
+"""The notebooks under papermill against the fixture results, and the ``notebooks`` command."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import nbformat
+import pytest
+
+from hmlib import notebooks as N
+
+ROOT = Path(__file__).resolve().parent.parent
+FIX = Path(__file__).parent / "fixtures" / "results"
+NAMES = ["00_tasks_and_robots", "01_training_curves", "02_transfer", "03_attention"]
+SMOKE = dict(profile="smoke", tasks=["Walker-v0", "Pusher-v0"], results_dir=str(FIX), golden_cases=0)
+EXPECTED = {  # figures each notebook must write from the fixture results
+    "00_tasks_and_robots": ["fig2_tasks.png", "fig2_tasks.svg"],
+    "01_training_curves": ["fig3_training_curves.png", "fig3_training_curves.svg", "table_train_final.csv",
+                           "table_train_final.md"],
+    "02_transfer": ["fig4_finetune_curves.png", "fig4_finetune_curves.svg", "fig4_zero_shot.png",
+                    "fig4_zero_shot.svg", "table_transfer.csv"],
+    "03_attention": ["fig5_attention_Pusher-v0_hm-d_seed0.png", "fig5_attention_Pusher-v0_hm-d_seed0.svg",
+                     "fig5_stable_rank_Pusher-v0_hm-d_seed0.png", "fig5_rollout_Pusher-v0_hm-d_seed0.gif"],
+}
+
+
+def test_every_notebook_has_a_parameters_cell():
+    assert [p.stem for p in N.available()] == NAMES
+    for path in N.available():
+        nb = nbformat.read(path, as_version=4)
+        tagged = [c for c in nb.cells if "parameters" in c.metadata.get("tags", [])]
+        assert len(tagged) == 1, path.name
+        params = N.notebook_parameters(path)
+        assert N.COMMON_PARAMETERS <= set(params), path.name
+        assert params["run"] == "False" and params["results_dir"] == '"results"'
+        # the cell after the parameters validates them through hmlib
+        after = nb.cells[nb.cells.index(tagged[0]) + 1].source
+        assert "A.check_params(" in after, path.name
+        assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), f"{path.name} has outputs"
+
+
+@pytest.fixture(scope="module")
+def executed(tmp_path_factory):
+    """Run every notebook once through the command line, plot-only (what `make figures` does)."""
+    tmp = tmp_path_factory.mktemp("nb")
+    args = ["notebooks", "--profile", "smoke", "--results-dir", str(FIX), "--figures-dir", str(tmp / "fig"),
+            "--output-dir", str(tmp / "exec"), "--tasks", "Walker-v0", "Pusher-v0", "--param", "golden_cases=0",
+            "--param", "gif_every=6"]
+    from hmlib.cli import main
+
+    rc = main(args)
+    return rc, tmp
+
+
+def test_notebooks_execute_and_write_figures(executed):
+    rc, tmp = executed
+    assert rc == 0
+    for name, files in EXPECTED.items():
+        nb = nbformat.read(tmp / "exec" / f"{name}.ipynb", as_version=4)
+        errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.output_type == "error"]
+        assert not errors, (name, errors)
+        assert (tmp / "exec" / f"{name}.html").stat().st_size > 10_000
+        for f in files:
+            assert (tmp / "fig" / f).stat().st_size > 500, f
+    # the injected parameters reached the notebook
+    nb = nbformat.read(tmp / "exec" / "01_training_curves.ipynb", as_version=4)
+    injected = [c for c in nb.cells if "injected-parameters" in c.metadata.get("tags", [])]
+    assert injected and 'profile = "smoke"' in injected[0].source
+
+
+def test_tables_from_fixtures_hold_ours_and_paper(executed):
+    _, tmp = executed
+    import pandas as pd
+
+    t = pd.read_csv(tmp / "fig" / "table_train_final.csv")
+    assert len(t) == 8 and {"ours_final", "paper_final"} <= set(t.columns)
+    z = pd.read_csv(tmp / "fig" / "table_transfer.csv")
+    assert {"ours_zero_shot", "paper_zero_shot", "ours_finetuned", "paper_finetuned"} <= set(z.columns)
+
+
+@pytest.mark.parametrize("name, override, message", [
+    ("01_training_curves", dict(tasks=["Walker-v0", "Hopper-v0"]), "unknown task 'Hopper-v0'"),
+    ("02_transfer", dict(methods=["hm-d", "gnn"]), "unknown method 'gnn'"),
+    ("03_attention", dict(profile="turbo"), "unknown profile 'turbo'"),
+    ("00_tasks_and_robots", dict(results_dir="/nonexistent/results"), "does not exist"),
+])
+def test_bad_parameter_stops_in_the_first_cells(tmp_path, name, override, message):
+    import papermill as pm
+
+    params = dict(SMOKE, figures_dir=str(tmp_path / "fig"), **override)
+    with pytest.raises(pm.PapermillExecutionError) as exc:
+        N.execute(ROOT / "notebooks" / f"{name}.ipynb", params, tmp_path, html=False)
+    assert exc.value.ename == "ValueError" and message in exc.value.evalue
+    nb = nbformat.read(tmp_path / f"{name}.ipynb", as_version=4)
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    failed = [i for i, c in enumerate(code) if any(o.output_type == "error" for o in c.get("outputs", []))]
+    assert failed == [2], failed  # parameters, injected parameters, then the check
+
+
+def test_no_results_for_the_profile_is_a_clear_error(tmp_path):
+    import papermill as pm
+
+    params = dict(SMOKE, profile="paper", figures_dir=str(tmp_path / "fig"))
+    with pytest.raises(pm.PapermillExecutionError) as exc:
+        N.execute(ROOT / "notebooks" / "01_training_curves.ipynb", params, tmp_path, html=False)
+    assert "no train results of profile 'paper'" in exc.value.evalue
+
+
+def test_command_line_helpers(capsys):
+    assert [p.stem for p in N.select(["01", "attention", "00_tasks_and_robots.ipynb"])] == \
+        ["01_training_curves", "03_attention", "00_tasks_and_robots"]
+    with pytest.raises(ValueError, match="unknown notebook 'nope'; known: 00_tasks_and_robots"):
+        N.select(["nope"])
+    assert N.parse_params(["a=3", "b=[1, 2]", "c=text", "d=true", "e=none"]) == \
+        dict(a=3, b=[1, 2], c="text", d=True, e=None)
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        N.parse_params(["novalue"])
+    from hmlib.cli import main
+
+    assert main(["notebooks", "--list"]) == 0
+    assert capsys.readouterr().out.split() == NAMES
+    assert main(["notebooks", "--only", "nope"]) == 2
+    assert "unknown notebook" in capsys.readouterr().err
+
+
+def test_failing_notebook_gives_exit_status_1(tmp_path, capsys):
+    from hmlib.cli import main
+
+    rc = main(["notebooks", "--profile", "smoke", "--only", "01", "--results-dir", str(FIX), "--tasks", "Nope-v0",
+               "--figures-dir", str(tmp_path / "f"), "--output-dir", str(tmp_path / "e"), "--no-html"])
+    out = capsys.readouterr().out
+    assert rc == 1 and "01_training_curves FAILED" in out and "unknown task 'Nope-v0'" in out
+    assert (tmp_path / "e" / "01_training_curves.ipynb").is_file()  # partly executed, readable
+    assert json.loads((tmp_path / "e" / "01_training_curves.ipynb").read_text())["cells"]

@@ -1,0 +1,206 @@
+"""PPO pieces on small hand-made tensors: GAE (with truncation), losses, normalisers, config."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hmlib.config import PROFILES, PPOConfig, get_profile, threads_from_env
+from hmlib.ppo import ObsNormalizer, RewardScaler, RunningMeanStd, compute_gae, policy_loss, value_loss
+
+
+# ----------------------------------------------------------------------------- GAE
+
+
+def _gae_case():
+    # T = 3 steps, E = 2 envs, gamma = lambda = 0.5.
+    # env 0: truncated (time limit) at t = 1 with V(final_obs) = 4; env 1: terminated at t = 2.
+    rewards = torch.tensor([[1.0, 0.0], [2.0, 0.0], [3.0, 1.0]])
+    values = torch.tensor([[0.5, 1.0], [1.0, 1.0], [1.5, 1.0]])
+    dones = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    trunc_values = torch.tensor([[0.0, 0.0], [4.0, 0.0], [0.0, 0.0]])
+    last_value = torch.tensor([2.0, 5.0])
+    return rewards, values, dones, trunc_values, last_value
+
+
+def test_gae_hand_computed_with_truncation():
+    rewards, values, dones, trunc_values, last_value = _gae_case()
+    adv, ret = compute_gae(rewards, values, dones, last_value, 0.5, 0.5, trunc_values)
+    # env 0: A2 = 3 + .5*2 - 1.5 = 2.5; A1 = (2 + .5*4) - 1 = 3 (chain cut, bootstrapped);
+    #        A0 = (1 + .5*1 - .5) + .25*3 = 1.75
+    # env 1: A2 = 1 - 1 = 0 (terminal: last_value ignored); A1 = .5 - 1 = -.5; A0 = -.5 + .25*(-.5) = -.625
+    expect = torch.tensor([[1.75, -0.625], [3.0, -0.5], [2.5, 0.0]])
+    assert torch.allclose(adv, expect)
+    assert torch.allclose(ret, expect + values)
+
+
+def test_gae_truncation_as_terminal_without_bootstrap():
+    rewards, values, dones, _, last_value = _gae_case()
+    adv, _ = compute_gae(rewards, values, dones, last_value, 0.5, 0.5, None)
+    assert adv[1, 0].item() == pytest.approx(2.0 - 1.0)
+    assert adv[0, 0].item() == pytest.approx(1.0 + 0.25 * 1.0)
+
+
+def test_gae_lambda_one_is_discounted_return_minus_value():
+    T = 5
+    r = torch.arange(1.0, T + 1).reshape(T, 1)
+    v = torch.full((T, 1), 0.3)
+    adv, ret = compute_gae(r, v, torch.zeros(T, 1), torch.tensor([10.0]), 0.9, 1.0)
+    g = 10.0
+    for t in reversed(range(T)):
+        g = r[t, 0].item() + 0.9 * g
+        assert ret[t, 0].item() == pytest.approx(g, rel=1e-6)
+
+
+# ----------------------------------------------------------------------------- losses
+
+
+def test_policy_loss_known_values():
+    old = torch.zeros(2)
+    new = torch.log(torch.tensor([1.5, 0.5]))
+    adv = torch.tensor([1.0, -1.0])
+    loss, kl, clipfrac = policy_loss(new, old, adv, 0.2)
+    # sample 0: max(-1.5, -1.2) = -1.2; sample 1: max(0.5, 0.8) = 0.8
+    assert loss.item() == pytest.approx((-1.2 + 0.8) / 2)
+    assert clipfrac.item() == 1.0
+    assert kl.item() == pytest.approx(((0.5 - math.log(1.5)) + (-0.5 - math.log(0.5))) / 2)
+
+
+def test_policy_loss_inside_clip_is_plain_surrogate_and_has_gradient():
+    new = torch.log(torch.tensor([1.05, 0.97])).requires_grad_()
+    adv = torch.tensor([2.0, 1.0])
+    loss, _, clipfrac = policy_loss(new, torch.zeros(2), adv, 0.1)
+    assert loss.item() == pytest.approx(-(1.05 * 2 + 0.97 * 1) / 2)
+    assert clipfrac.item() == 0.0
+    loss.backward()
+    assert torch.all(new.grad != 0)
+
+
+def test_value_loss_clipped_and_plain():
+    new = torch.tensor([1.0, 3.0])
+    old = torch.tensor([0.0, 2.9])
+    ret = torch.tensor([2.0, 3.0])
+    # s0: max((1-2)^2, (0.5-2)^2) = 2.25; s1: max(0, 0) = 0
+    assert value_loss(new, old, ret, 0.5, clipped=True).item() == pytest.approx(0.5 * 2.25 / 2)
+    assert value_loss(new, old, ret, 0.5, clipped=False).item() == pytest.approx(0.5 * 1.0 / 2)
+
+
+# ----------------------------------------------------------------------------- normalisers
+
+
+def test_running_mean_std_merges_batches():
+    rng = np.random.default_rng(0)
+    x = rng.normal(3.0, 2.0, size=(1000, 4))
+    rms = RunningMeanStd(4, epsilon=1e-12)
+    for chunk in np.array_split(x, 7):
+        rms.update(chunk)
+    assert np.allclose(rms.mean, x.mean(0))
+    assert np.allclose(rms.var, x.var(0))
+    rms.update(np.zeros((0, 4)))  # empty batch: no-op
+    assert np.allclose(rms.mean, x.mean(0))
+
+
+def test_obs_normalizer_counts_only_nonempty_cells_and_keeps_empties_zero():
+    rng = np.random.default_rng(1)
+    E = 3
+    mask = np.zeros((E, 25), dtype=bool)
+    mask[:, :10] = True
+    mask[1, 10:20] = True
+    nodes = np.zeros((E, 25, 8))
+    nodes[mask] = rng.normal(5.0, 0.5, size=(mask.sum(), 8))
+    glob = rng.normal([1.0, -100.0], [0.1, 10.0], size=(E, 2))
+    norm = ObsNormalizer(2)
+    norm.update(nodes, glob, mask)
+    assert np.allclose(norm.nodes.mean, nodes[mask].mean(0), atol=1e-3)   # zeros of empty cells not counted
+    assert np.allclose(norm.globals.mean, glob.mean(0), atol=1e-2)        # per global feature
+    n, g = norm.normalize(nodes, glob, mask)
+    assert n.dtype == torch.float32 and n.shape == (E, 25, 8) and g.shape == (E, 2)
+    assert torch.all(n[torch.from_numpy(~mask)] == 0)
+    assert abs(float(n[torch.from_numpy(mask)].mean())) < 1e-3
+    # the 8 features share one statistic across cells: cell 0 and cell 5 with equal inputs map equally
+    same = nodes.copy()
+    same[0, 5] = same[0, 0]
+    n2, _ = norm.normalize(same, glob, mask)
+    assert torch.equal(n2[0, 5], n2[0, 0])
+    # clipping
+    far = nodes.copy()
+    far[mask] = 1e6
+    n3, _ = norm.normalize(far, glob, mask)
+    assert float(n3.max()) == pytest.approx(10.0)
+
+
+def test_obs_normalizer_state_roundtrip_and_global_dim_check():
+    norm = ObsNormalizer(3)
+    norm.update(np.ones((2, 25, 8)), np.ones((2, 3)) * 4, np.ones((2, 25), dtype=bool))
+    other = ObsNormalizer(3)
+    other.load_state_dict(norm.state_dict())
+    assert np.array_equal(other.globals.mean, norm.globals.mean) and other.nodes.count == norm.nodes.count
+    with pytest.raises(ValueError, match="global features"):
+        ObsNormalizer(2).load_state_dict(norm.state_dict())
+
+
+def test_reward_scaler_is_per_body():
+    body_index = np.array([0, 0, 1, 1])
+    sc = RewardScaler(body_index, 2, gamma=0.99)
+    rng = np.random.default_rng(0)
+    outs = []
+    for _ in range(300):
+        r = np.concatenate([rng.normal(1.0, 0.1, 2), rng.normal(100.0, 10.0, 2)])
+        outs.append(sc(r, np.zeros(4, dtype=bool)))
+    late = np.abs(np.array(outs[-50:]))
+    # both bodies end up on the same scale although their raw rewards differ 100x
+    assert 0.2 < late[:, :2].mean() / late[:, 2:].mean() < 5
+    assert sc.rms[1].var > 100 * sc.rms[0].var
+    # returns reset where done
+    sc(np.ones(4), np.array([True, False, True, False]))
+    assert sc.returns[0] == 0 and sc.returns[2] == 0 and sc.returns[1] != 0
+
+
+def test_reward_scaler_hand_case_and_clip():
+    sc = RewardScaler(np.array([0, 0]), 1, gamma=0.5, eps=0.0)
+    out = sc(np.array([1.0, 3.0]), np.array([False, False]))
+    # returns = [1, 3] (batch mean 2, var 1, count 2) merged into the prior (mean 0, var 1, count 1e-4)
+    tot = 1e-4 + 2
+    var = (1.0 * 1e-4 + 1.0 * 2 + 2.0 ** 2 * 1e-4 * 2 / tot) / tot
+    assert np.allclose(out, np.array([1.0, 3.0]) / math.sqrt(var))
+    out2 = sc(np.array([0.0, 0.0]), np.array([False, False]))  # returns now [0.5, 1.5]
+    assert np.all(out2 == 0)
+    assert np.allclose(sc.returns, [0.5, 1.5])
+    big = RewardScaler(np.array([0]), 1, gamma=0.5, clip=10.0)
+    big.rms[0].var = np.array(1e-6)
+    assert big(np.array([5.0]), np.array([False]))[0] <= 10.0
+
+
+def test_reward_scaler_disabled_passes_rewards_through():
+    sc = RewardScaler(np.array([0, 1]), 2, gamma=0.9, enabled=False)
+    r = np.array([3.0, -4.0])
+    assert np.array_equal(sc(r, np.zeros(2, dtype=bool)), r)
+
+
+# ----------------------------------------------------------------------------- config
+
+
+def test_profiles_and_validation():
+    assert set(PROFILES) == {"smoke", "cpu", "paper"}
+    p = get_profile("paper")
+    assert (p.n_train_bodies, p.ppo.n_envs, p.ppo.n_steps, p.ppo.n_epochs, p.ppo.minibatch_size) == (15, 16, 128, 4, 170)
+    assert (p.ppo.lr, p.ppo.clip_coef, p.iterations, p.eval_interval, len(p.seeds), p.finetune_iterations) == \
+        (1e-4, 0.1, 1000, 50, 5, 500)
+    assert p.ppo.adam_eps == 1e-5 and p.ppo.gamma == 0.99 and p.ppo.gae_lambda == 0.95
+    assert p.ppo.max_grad_norm == 0.5 and p.ppo.vf_coef == 0.5 and p.ppo.clip_value_loss
+    with pytest.raises(ValueError, match="unknown profile"):
+        get_profile("fast")
+    with pytest.raises(ValueError, match="n_envs"):
+        PPOConfig(n_envs=0)
+    d = p.to_dict()
+    assert d["ppo"]["minibatch_size"] == 170 and d["name"] == "paper"
+
+
+def test_threads_from_env(monkeypatch):
+    monkeypatch.setenv("HMLIB_THREADS", "3")
+    assert threads_from_env() == 3
+    monkeypatch.setenv("HMLIB_THREADS", "0")
+    with pytest.raises(ValueError):
+        threads_from_env()
+    monkeypatch.delenv("HMLIB_THREADS")
+    assert threads_from_env(2) == 2
