@@ -5,6 +5,8 @@ PY     := $(VENV)/bin/python
 PROFILE ?= cpu
 WORKERS ?= 1
 THREADS ?= 2
+NB      ?=
+NB_ONLY := $(if $(NB),--only $(NB))
 export OMP_NUM_THREADS ?= $(THREADS)
 export HMLIB_THREADS ?= $(THREADS)
 
@@ -13,7 +15,7 @@ export HMLIB_THREADS ?= $(THREADS)
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
-	@echo "  variables: PROFILE=$(PROFILE) (smoke|cpu|paper)  WORKERS=$(WORKERS)  THREADS=$(THREADS)"
+	@echo "  variables: PROFILE=$(PROFILE) (smoke|cpu|paper)  WORKERS=$(WORKERS)  THREADS=$(THREADS)  NB=(one notebook, e.g. 01)"
 
 $(VENV)/.installed: environment.txt
 	$(PYTHON) -m venv $(VENV)
@@ -30,12 +32,12 @@ test: setup ## run the test suite (fails when no test ran)
 smoke: setup ## the whole chain at the smoke profile (minutes)
 	$(MAKE) reproduce PROFILE=smoke
 
-reproduce: setup ## run the experiments at PROFILE, then every notebook (resumable)
+reproduce: setup ## run the experiments at PROFILE, then every notebook (resumable: rerun to continue)
 	$(PY) -m hmlib sweep --profile $(PROFILE) --workers $(WORKERS)
-	$(PY) -m hmlib notebooks --profile $(PROFILE) --run
+	$(PY) -m hmlib notebooks --profile $(PROFILE) --run $(NB_ONLY)
 
-figures: setup ## regenerate every figure from results/ only (no training)
-	$(PY) -m hmlib notebooks --profile $(PROFILE)
+figures: setup ## regenerate every figure from results/ only (no training); NB=01 for one notebook
+	$(PY) -m hmlib notebooks --profile $(PROFILE) $(NB_ONLY)
 
 clean: ## remove executed notebooks, caches and checkpoints (keeps results/)
 	rm -rf notebooks/executed .pytest_cache checkpoints

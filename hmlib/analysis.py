@@ -569,12 +569,15 @@ def _plt():
 def save_figure(fig: Any, figures_dir: str | Path, name: str, formats: Sequence[str] = ("png", "svg"),
                 dpi: int = 150) -> list[Path]:
     """Save ``fig`` as ``<figures_dir>/<name>.png`` and ``.svg``; returns the paths."""
+    import matplotlib
+
     figures_dir = Path(figures_dir)
     figures_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     for ext in formats:
         p = figures_dir / f"{name}.{ext}"
-        fig.savefig(p, dpi=dpi, bbox_inches="tight", metadata={"Date": None} if ext == "svg" else None)
+        with matplotlib.rc_context({"svg.hashsalt": name}):  # same results -> same SVG bytes
+            fig.savefig(p, dpi=dpi, bbox_inches="tight", metadata={"Date": None} if ext == "svg" else None)
         paths.append(p)
     return paths
 

@@ -330,3 +330,22 @@ def test_vecenv_auto_reset_with_engine():
     np.testing.assert_array_equal(obs.nodes, first.nodes)
     np.testing.assert_array_equal(obs.globals, first.globals)
     assert not np.array_equal(info["final_obs"].nodes, first.nodes)
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+@pytest.mark.parametrize("task", hmlib.TASKS)
+def test_gymnasium_env_checker(task):
+    from gymnasium.utils.env_checker import check_env
+
+    check_env(make(task, BODY_B).unwrapped, skip_render_check=True)
+
+
+def test_make_accepts_other_body_shapes():
+    env = make("Walker-v0", np.array([[3, 3, 3, 3, 3, 3, 3]]))
+    obs, _ = env.reset()
+    assert obs.shape == (2 + 2 * 16,) and env.action_space.shape == (7,)
+    for _ in range(3):
+        obs, r, term, trunc, _ = env.step(np.full(7, 1.3))
+    assert np.isfinite(obs).all() and not term
+    with pytest.raises(ValueError, match="shape"):
+        VecEnv("Walker-v0", [np.array([[3, 3, 3, 3, 3, 3, 3]])])

@@ -92,9 +92,9 @@ def test_eight_neighbourhood_hears_diagonals():
     assert sup[6, 0] and sup[6, 12]
 
 
-def _reference_layer(layer, x, body, kind, convention="empty-source"):
+def _reference_layer(layer, x, body, kind, convention="empty-source", neighbourhood=4):
     """Slow per-node HGT layer from the formula and morphology's global edge tables. x: [25, d]."""
-    g = M.body_graph(body, convention=convention)
+    g = M.body_graph(body, neighbourhood, convention)
     table = g.edges(kind)
     h, dk = layer.h, layer.dk
     out = x.clone()
@@ -123,11 +123,12 @@ def _reference_layer(layer, x, body, kind, convention="empty-source"):
     return out
 
 
-@pytest.mark.parametrize("method,conv,per_head", [("hm-d", "empty-source", False), ("hm-n", "empty-source", False),
-                                                  ("hm-nd", "empty-source", True), ("hm-n", "empty-target", False),
-                                                  ("hm-nd", "empty-target", False)])
-def test_batched_layer_equals_per_node_reference(method, conv, per_head):
-    ac = _model(method, convention=conv, per_head_messages=per_head)
+@pytest.mark.parametrize("method,conv,per_head,nb", [
+    ("hm-d", "empty-source", False, 4), ("hm-n", "empty-source", False, 4), ("hm-nd", "empty-source", True, 4),
+    ("hm-d", "empty-target", True, 4), ("hm-n", "empty-target", False, 4), ("hm-nd", "empty-target", False, 4),
+    ("hm-d", "empty-source", False, 8), ("hm-nd", "empty-source", False, 8), ("hm-n", "empty-target", True, 8)])
+def test_batched_layer_equals_per_node_reference(method, conv, per_head, nb):
+    ac = _model(method, convention=conv, per_head_messages=per_head, neighbourhood=nb)
     layer = ac.actor.layers[0]
     bodies = _bodies()
     graph = ac.graphs(bodies)
@@ -135,7 +136,7 @@ def test_batched_layer_equals_per_node_reference(method, conv, per_head):
     y, attn = layer(x, graph, return_attn=True)
     kind = {"hm-d": "d", "hm-n": "n", "hm-nd": "nd"}[method]
     for i, body in enumerate(bodies):
-        ref = _reference_layer(layer, x[i], body, kind, conv)
+        ref = _reference_layer(layer, x[i], body, kind, conv, nb)
         assert torch.allclose(y[i], ref, atol=1e-10), f"body {i}"
     # attention: rows of cells with neighbours sum to 1, zero off the neighbourhood
     adj = graph.adj.unsqueeze(1)

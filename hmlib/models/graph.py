@@ -11,7 +11,7 @@ A :class:`GraphBatch` holds, for NB bodies of C = 25 cells (row-major, 5x5):
     slot_rel  [NB, C, S] int64 the same per neighbour slot: slot k of target t is the cell in
               direction k (morphology.DIRECTIONS; S = 4 or 8), -1 where no edge; None likewise
 ``batch[idx]`` (idx: int array / tensor / slice / list of body ids) gathers rows, so a minibatch
-mixing bodies is ``graphs[body_ids]``. Derived tensors (type-sorted permutation, one-hot relation
+mixing bodies is ``graphs[body_ids]``. Derived tensors (type-sorted permutation, neighbour-slot masks
 tensor) are computed lazily once per GraphBatch and cached, so actor, critic and every layer of a
 minibatch share them.
 """

@@ -24,12 +24,17 @@ from torch import nn
 
 from hmlib import morphology as M
 from hmlib.models.common import Decoder, TypedLinear, mlp, split_sorted
-from hmlib.models.graph import CELLS, GraphBatch, RelationLayout
+from hmlib.models.graph import CELLS, GraphBatch, RelationLayout, slot_neighbours
 
 
 class HGTLayer(nn.Module):
     """One HGT layer; see the module docstring. ``per_head_messages``: one E per (edge type, head)
-    instead of one shared by the heads (the original shares them)."""
+    instead of one shared by the heads (the original shares them).
+
+    Neighbours are handled as S = 4 (or 8) slots per target, one per direction: the states are
+    laid on the 5x5 grid, padded to 7x7, and the neighbour in direction k is a shifted view (no
+    gather, no dense 25 x 25 attention). Parameters: kv [source types, d, 2d], q and out
+    [target types, d, d] (TypedLinear), msg [edge types, 1 or h, d_k, d_k]."""
 
     def __init__(self, layout: RelationLayout, d_model: int = 128, heads: int = 2,
                  per_head_messages: bool = False):
@@ -46,49 +51,88 @@ class HGTLayer(nn.Module):
         std = math.sqrt(2.0 / (2 * self.dk))  # Xavier normal per d_k x d_k matrix
         nn.init.normal_(self.msg, 0.0, std)
         self.register_buffer("groups", torch.from_numpy(layout.groups.clip(min=0)), persistent=False)
-        self.tgt_types = tuple(tgt_types)
+        self.register_buffer("nbr", torch.from_numpy(slot_neighbours(layout.neighbourhood)), persistent=False)
+        self.offsets = [(dr, dc) for _, dr, dc in M.DIRECTIONS[:layout.neighbourhood]]
+        # edge kind "d": local relation id == slot (direction) for every target type
+        self.slot_is_relation = layout.shared and layout.n_local == layout.neighbourhood
 
     def _messages(self, tau: int) -> torch.Tensor:
         """Stacked message matrices of target type tau: [he, R * d_k, d_k]."""
         e = self.msg.index_select(0, self.groups[tau])  # [R, he, dk, dk]
         return e.permute(1, 0, 2, 3).reshape(e.shape[1], -1, self.dk)
 
+    @staticmethod
+    def _msg_apply(u: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+        """u: [n, h, K], e: [he, K, dk] -> [n, h, dk]."""
+        if e.shape[0] == 1:
+            return u @ e[0]
+        return (u.transpose(0, 1) @ e).transpose(0, 1)
+
+    def _kvq(self, xs: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        """Type-sorted [k | v | q] rows [N, 3d]; zeros where a type has no such map."""
+        d, parts = self.d, []
+        for tau, seg in enumerate(xs):
+            if seg.shape[0] == 0:
+                continue
+            rs, rt = self.kv.row[tau], self.q.row[tau]
+            if rs >= 0 and rt >= 0:
+                w = torch.cat([self.kv.weight[rs], self.q.weight[rt]], 1)
+                parts.append(torch.addmm(torch.cat([self.kv.bias[rs], self.q.bias[rt]]), seg, w))
+            elif rs >= 0:
+                parts.append(F.pad(torch.addmm(self.kv.bias[rs], seg, self.kv.weight[rs]), (0, d)))
+            else:
+                parts.append(F.pad(torch.addmm(self.q.bias[rt], seg, self.q.weight[rt]), (2 * d, 0)))
+        return torch.cat(parts, 0)
+
     def forward(self, x: torch.Tensor, g: GraphBatch, return_attn: bool = False
                 ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """x: [B, C, d] -> ([B, C, d], attention [B, h, C, C] or None)."""
         b, c, d = x.shape
-        h, dk, r = self.h, self.dk, self.layout.n_local
+        h, dk, n_slots = self.h, self.dk, len(self.offsets)
         perm, inv, counts = g.type_groups()
         xs = split_sorted(x.reshape(b * c, d), perm, counts)
-        kv = self.kv.sorted_forward(xs).index_select(0, inv)     # [B*C, 2d]
-        q = self.q.sorted_forward(xs).index_select(0, inv)       # [B*C, d]
-        k, v = kv.view(b, c, 2, h, dk).permute(2, 0, 3, 1, 4)    # [B, h, C, dk] each
-        q = q.view(b, c, h, dk).transpose(1, 2)
-        scores = (q @ k.transpose(-1, -2)) * (1.0 / math.sqrt(dk))   # [B, h, C(t), C(s)]
-        adj = g.adj.unsqueeze(1)
-        scores = scores.masked_fill(~adj, -1e9)
-        alpha = torch.softmax(scores, -1) * adj                  # rows without neighbours -> 0
-        a_rel = alpha.unsqueeze(3) * g.rel_onehot(x.dtype).unsqueeze(1)   # [B, h, C, R, C]
-        u = a_rel.reshape(b * h, c * r, c) @ v.reshape(b * h, c, dk)      # [B*h, C*R, dk]
-        u = u.view(b, h, c, r * dk).transpose(1, 2).reshape(b * c, h, r * dk)
-        us = split_sorted(u, perm, counts)
+        kvq = self._kvq(xs).index_select(0, inv).view(b, 5, 5, 3 * d)
+        q = kvq[..., 2 * d:].unflatten(-1, (h, dk))                    # [B, 5, 5, h, dk]
+        kvp = F.pad(kvq[..., :2 * d], (0, 0, 1, 1, 1, 1))              # [B, 7, 7, 2d]
+        scale = 1.0 / math.sqrt(dk)
+        kv_slots = [kvp[:, 1 + dr:6 + dr, 1 + dc:6 + dc] for dr, dc in self.offsets]
+        scores = torch.stack([(q * s[..., :d].unflatten(-1, (h, dk))).sum(-1) for s in kv_slots], -1)
+        mask = g.slot_mask().view(b, 5, 5, 1, n_slots)
+        alpha = torch.softmax(scores.mul(scale).masked_fill(~mask, -1e9), -1) * mask  # [B, 5, 5, h, S]
+        u = torch.stack([alpha[..., k:k + 1] * s[..., d:].unflatten(-1, (h, dk))
+                         for k, s in enumerate(kv_slots)], 4)          # [B, 5, 5, h, S, dk]
+        u = u.view(b * c, h, n_slots, dk)
+        if self.slot_is_relation:
+            agg = self._msg_apply(u.view(b * c, h, n_slots * dk), self._messages(self.out.types[0]))
+            aggs = split_sorted(F.gelu(agg.reshape(b * c, d)), perm, counts)
+        else:
+            us = split_sorted(u, perm, counts)
+            rels = split_sorted(g.slot_rel.reshape(b * c, n_slots), perm, counts)
         outs = []
-        for tau, seg in enumerate(us):
-            if seg.shape[0] == 0:
+        for tau in range(len(counts)):
+            n = counts[tau]
+            if n == 0:
                 continue
             rr = self.out.row[tau]
             if rr < 0:  # never a target: no update
-                outs.append(seg.new_zeros(seg.shape[0], d))
+                outs.append(x.new_zeros(n, d))
                 continue
-            e = self._messages(tau)                               # [he, R*dk, dk]
-            if e.shape[0] == 1:
-                agg = seg @ e[0]                                  # [n, h, dk]
+            if self.slot_is_relation:
+                a = aggs[tau]
             else:
-                agg = torch.einsum("nhk,hkj->nhj", seg, e)
-            agg = F.gelu(agg.reshape(-1, d))
-            outs.append(torch.addmm(self.out.bias[rr], agg, self.out.weight[rr]))
+                r = self.layout.n_local
+                idx = rels[tau].clamp_min(0).view(n, 1, n_slots, 1).expand(n, h, n_slots, dk)
+                bins = us[tau].new_zeros(n, h, r, dk).scatter_add(2, idx, us[tau])
+                a = F.gelu(self._msg_apply(bins.view(n, h, r * dk), self._messages(tau)).reshape(n, d))
+            outs.append(torch.addmm(self.out.bias[rr], a, self.out.weight[rr]))
         upd = torch.cat(outs, 0).index_select(0, inv).view(b, c, d)
-        return x + upd, (alpha if return_attn else None)
+        attn = None
+        if return_attn:  # dense [B, h, C, C]: row = target, column = source
+            dense = alpha.new_zeros(b, c, h, c + 1)
+            idx = self.nbr.view(1, c, 1, n_slots).expand(b, c, h, n_slots)
+            dense.scatter_(3, idx, alpha.reshape(b, c, h, n_slots))
+            attn = dense[..., :c].transpose(1, 2)
+        return x + upd, attn
 
 
 class HeteroMorpheus(nn.Module):
