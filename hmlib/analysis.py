@@ -95,11 +95,24 @@ def resolve_path(path: str | Path) -> Path:
     return p if p.is_absolute() else (PROJECT_ROOT / p)
 
 
+def _split_list(text: str) -> list[Any]:
+    """ "a,b" or '["a", "b"]' (what `papermill -p` passes) -> ["a", "b"]."""
+    text = text.strip()
+    if text.startswith("[") or text.startswith("("):
+        import ast
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            raise ValueError(f"cannot read {text!r} as a list") from None
+        return list(value) if isinstance(value, (list, tuple)) else [value]
+    return [v.strip() for v in text.split(",") if v.strip()]
+
+
 def _as_names(value: Any, known: Sequence[str], what: str) -> tuple[str, ...]:
     if value is None or (isinstance(value, str) and value.lower() == "all"):
         return tuple(known)
     if isinstance(value, str):
-        value = [v.strip() for v in value.split(",") if v.strip()]
+        value = _split_list(value)
     try:
         names = [str(v) for v in value]
     except TypeError:
@@ -119,7 +132,7 @@ def _as_seeds(value: Any) -> tuple[int, ...] | None:
     if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
         value = [value]
     if isinstance(value, str):
-        value = [v.strip() for v in value.split(",") if v.strip()]
+        value = _split_list(value)
     try:
         seeds = [int(v) for v in value]
         ok = all(float(v) == int(v) for v in value)
@@ -584,9 +597,11 @@ def save_figure(fig: Any, figures_dir: str | Path, name: str, formats: Sequence[
 
 def _task_axes(tasks: Sequence[str], height: float = 3.0, width: float = 3.6):
     plt = _plt()
-    n = len(tasks)
+    n = max(1, len(tasks))
     cols = min(n, 3) if n > 3 else n
     rows = math.ceil(n / cols)
+    if n == 1:
+        width, height = 6.0, 3.6
     fig, axes = plt.subplots(rows, cols, figsize=(width * cols, height * rows), squeeze=False)
     flat = list(axes.ravel())
     for ax in flat[n:]:
@@ -699,6 +714,7 @@ def plot_stable_rank(run: AttentionRun, title: str = ""):
                     color=c, fontsize=8)
     ax.set_xlabel("rollout step")
     ax.set_ylabel("stable rank  $\\|A\\|_F^2 / \\|A\\|_2^2$")
+    ax.ticklabel_format(axis="y", useOffset=False)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, frameon=False, loc="best")
     if title:
@@ -758,7 +774,7 @@ def plot_attention_figure(run: AttentionRun, title: str = ""):
     from hmlib.sim.render import draw_scene, view_box
     plt = _plt()
     fig = plt.figure(figsize=(9.0, 9.6))
-    gs = fig.add_gridspec(3, 2, height_ratios=(1.0, 1.0, 1.5))
+    gs = fig.add_gridspec(3, 2, height_ratios=(1.0, 1.0, 1.5), hspace=0.4)
     ax = fig.add_subplot(gs[0, :])
     sr = np.atleast_1d(stable_rank(run.attention))
     ax.plot(np.arange(len(sr)), sr, color="k", lw=1.4)
@@ -769,6 +785,7 @@ def plot_attention_figure(run: AttentionRun, title: str = ""):
                     color=c, fontsize=8)
     ax.set_xlabel("rollout step")
     ax.set_ylabel("stable rank")
+    ax.ticklabel_format(axis="y", useOffset=False)
     ax.grid(alpha=0.3)
     try:
         scene, pos, hide = attention_positions(run)
@@ -839,7 +856,7 @@ def plot_task_frames(tasks: Sequence[str], bodies: dict[str, np.ndarray] | None 
                  bbox_transform=fig.transFigure)
     if title:
         fig.suptitle(title)
-    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    fig.subplots_adjust(left=0.02, right=0.98, bottom=0.12, top=0.85, wspace=0.08)
     return fig
 
 
@@ -1018,6 +1035,8 @@ def experiment_command(kind: str, params: Params, *, extra: Sequence[str] = ()) 
     (None when the sweep has nothing to run for them, e.g. attention outside Pusher/HM).
 
     The sweep is resumable: it skips complete stages and continues incomplete ones, printing progress.
+    Checkpoints go to the sweep's default (``checkpoints/`` in the project root) unless
+    ``params.extra["checkpoint_dir"]`` names another folder.
     """
     import sys
     if kind not in STAGES:
@@ -1032,8 +1051,10 @@ def experiment_command(kind: str, params: Params, *, extra: Sequence[str] = ()) 
            "--tasks", *tasks, "--methods", *methods]
     if params.seeds is not None:
         cmd += ["--seeds", *map(str, params.seeds)]
-    cmd += ["--results-dir", str(params.results_dir), *extra]
-    return cmd
+    cmd += ["--results-dir", str(params.results_dir)]
+    if params.extra.get("checkpoint_dir"):
+        cmd += ["--checkpoint-dir", str(resolve_path(params.extra["checkpoint_dir"]))]
+    return cmd + list(extra)
 
 
 def run_missing(params: Params, kind: str, *, dry_run: bool = False) -> list[tuple[str, str, int]]:

@@ -50,6 +50,9 @@ def test_check_params_defaults_and_normalisation(tmp_path):
     p = A.check_params("cpu", "Walker-v0,Pusher-v0", ["hm-d", "hm-nd"], [1, 0, 1], FIX, tmp_path)
     assert p.tasks == ("Walker-v0", "Pusher-v0") and p.methods == ("hm-d", "hm-nd") and p.seeds == (1, 0)
     assert A.check_params("paper", seeds=3, results_dir=FIX, figures_dir=tmp_path).seeds == (3,)
+    # what `papermill -p tasks '[...]'` passes: a string holding a list
+    p = A.check_params("smoke", '["Walker-v0", "Pusher-v0"]', "hm-d", "[0, 2]", FIX, tmp_path)
+    assert p.tasks == ("Walker-v0", "Pusher-v0") and p.methods == ("hm-d",) and p.seeds == (0, 2)
 
 
 @pytest.mark.parametrize("kwargs, message", [
@@ -231,6 +234,8 @@ def test_figures_written_as_png_and_svg(tmp_path, params):
     assert len(visible[0].get_lines()) == 2 * len(params.methods)
     with pytest.raises(ValueError, match="paper_x"):
         A.plot_curves(summary, None, params.tasks, params.methods, paper_x="log")
+    again = A.save_figure(fig, tmp_path / "again", "curves")
+    assert again[1].read_bytes() == paths[1].read_bytes()  # SVG bytes depend on the results only
 
 
 def test_paper_curves_rescaled_to_our_run(params):
@@ -374,3 +379,30 @@ def test_attention_without_package_positions_hides_the_package(tmp_path):
     with pytest.raises(ValueError, match="holds 100 points, the body has"):
         A.attention_positions(A.load_attention(tmp_path, "Pusher-v0", "hm-d", 0))
     assert A.plot_attention_figure(A.load_attention(tmp_path, "Pusher-v0", "hm-d", 0)).axes
+
+
+def test_run_true_dry_run_prints_the_sweep(params, capsys):
+    p = A.Params("smoke", ("Pusher-v0",), ("hm-d",), (0,), params.results_dir, params.figures_dir, True,
+                 {"checkpoint_dir": str(params.figures_dir / "ck")})
+    A.run_missing(p, "attention", dry_run=True)
+    out = capsys.readouterr().out
+    assert "running: python -m hmlib sweep --profile smoke --stages train attention --tasks Pusher-v0" in out
+    assert f"--checkpoint-dir {params.figures_dir / 'ck'}" in out
+
+
+@pytest.mark.slow
+def test_run_true_makes_the_results_the_notebooks_plot(tmp_path):
+    """run=True: the real (smoke) sweep fills an empty results_dir; the plots then read it."""
+    pytest.importorskip("hmlib.robots")
+    p = A.check_params("smoke", ["Pusher-v0"], ["hm-d"], [0], tmp_path / "res", tmp_path / "fig", True,
+                       checkpoint_dir=str(tmp_path / "ck"))
+    assert A.run_missing(p, "transfer") == [("Pusher-v0", "hm-d", 0)]
+    assert A.run_missing(p, "attention") == [("Pusher-v0", "hm-d", 0)]
+    assert A.missing_runs(p, "train") == [] and A.missing_runs(p, "transfer") == []
+    t = A.final_returns_table(A.load_results(p, "train"))
+    assert len(t) == 1 and np.isfinite(t["ours_final"]).all()
+    z = A.transfer_table(A.load_results(p, "transfer"))
+    assert np.isfinite(z["ours_zero_shot"]).all()
+    r = A.load_attention(p.results_dir, "Pusher-v0", "hm-d", 0)
+    A.save_figure(A.plot_attention_figure(r), p.figures_dir, "fig5")
+    assert A.run_missing(p, "train") == []  # second call: nothing missing, the sweep skips it

@@ -174,3 +174,15 @@ def test_bad_inputs_raise():
         eng.reset([3])
     with pytest.raises(ValueError):
         eng.reset([0], pos0=[np.zeros((2, 2))])
+
+
+def test_field_and_ndarray_storage_agree_bit_for_bit():
+    eng_a, scenes, recs = _two_task_engine("Pusher-v0", 2)
+    eng_b = Engine(scenes, storage="field")
+    assert eng_a.storage == "ndarray" and eng_b.storage == "field"
+    for t in range(20):
+        a = _actions(recs, t, eng_a.max_actuators)
+        np.testing.assert_array_equal(eng_a.step(a), eng_b.step(a))
+    np.testing.assert_array_equal(eng_a.pos, eng_b.pos)
+    np.testing.assert_array_equal(eng_a.vel, eng_b.vel)
+    eng_b.close()

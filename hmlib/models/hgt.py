@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -31,9 +32,9 @@ class HGTLayer(nn.Module):
     """One HGT layer; see the module docstring. ``per_head_messages``: one E per (edge type, head)
     instead of one shared by the heads (the original shares them).
 
-    Neighbours are handled as S = 4 (or 8) slots per target, one per direction: the states are
-    laid on the 5x5 grid, padded to 7x7, and the neighbour in direction k is a shifted view (no
-    gather, no dense 25 x 25 attention). Parameters: kv [source types, d, 2d], q and out
+    Neighbours are handled as S = 4 (or 8) slots per target, one per direction: scores come from
+    one dense q k^T per sample and head (25 x 25, cheap) read at the S slots; one gather brings
+    the neighbours' values next to each target ([B, C, S, h, d_k]). Parameters: kv [source types, d, 2d], q and out
     [target types, d, d] (TypedLinear), msg [edge types, 1 or h, d_k, d_k]."""
 
     def __init__(self, layout: RelationLayout, d_model: int = 128, heads: int = 2,
@@ -52,21 +53,44 @@ class HGTLayer(nn.Module):
         nn.init.normal_(self.msg, 0.0, std)
         self.register_buffer("groups", torch.from_numpy(layout.groups.clip(min=0)), persistent=False)
         self.register_buffer("nbr", torch.from_numpy(slot_neighbours(layout.neighbourhood)), persistent=False)
-        self.offsets = [(dr, dc) for _, dr, dc in M.DIRECTIONS[:layout.neighbourhood]]
-        # edge kind "d": local relation id == slot (direction) for every target type
-        self.slot_is_relation = layout.shared and layout.n_local == layout.neighbourhood
+        # source-side messages: a source s sends E[edge(t, s)] v_s, and edge(t, s) depends only on
+        # the source type and a "context" of the target: (direction if the kind uses it) x
+        # (target type if the kind uses it). ctx_ids[src type, context] = global edge-type id.
+        use_dir, use_tgt = layout.kind in ("d", "nd"), layout.kind in ("n", "nd")
+        n_dir, n_tgt = (layout.neighbourhood if use_dir else 1), (len(tgt_types) if use_tgt else 1)
+        self.n_ctx = n_dir * n_tgt
+        space = M.edge_type_space(layout.kind, layout.neighbourhood, layout.convention)
+        ctx_ids = np.zeros((M.N_TYPES, self.n_ctx), dtype=np.int64)
+        for sigma in src_types:
+            for k in range(n_dir):
+                for i in range(n_tgt):
+                    ctx_ids[sigma, k * n_tgt + i] = space[k, sigma, tgt_types[i] if use_tgt else tgt_types[0]]
+        assert (ctx_ids[list(src_types)] >= 0).all()
+        self.register_buffer("ctx_ids", torch.from_numpy(ctx_ids), persistent=False)
+        self.src_shared = bool((ctx_ids[list(src_types)] == ctx_ids[src_types[0]]).all())
+        tgt_index = np.full(M.N_TYPES, -1, dtype=np.int64)
+        tgt_index[list(tgt_types)] = np.arange(len(tgt_types))
+        self.register_buffer("tgt_index", torch.from_numpy(tgt_index if use_tgt else np.zeros(M.N_TYPES, np.int64)),
+                             persistent=False)
+        self.register_buffer("slot_dir", torch.arange(layout.neighbourhood) * n_tgt if use_dir
+                             else torch.zeros(layout.neighbourhood, dtype=torch.long), persistent=False)
+        self.src_types = tuple(src_types)
 
-    def _messages(self, tau: int) -> torch.Tensor:
-        """Stacked message matrices of target type tau: [he, R * d_k, d_k]."""
-        e = self.msg.index_select(0, self.groups[tau])  # [R, he, dk, dk]
-        return e.permute(1, 0, 2, 3).reshape(e.shape[1], -1, self.dk)
+    def _src_messages(self, sigma: int) -> torch.Tensor:
+        """Message matrices a source of type sigma uses, side by side over the contexts:
+        [he, d_k, n_ctx * d_k]."""
+        e = self.msg.index_select(0, self.ctx_ids[sigma])  # [n_ctx, he, dk, dk]
+        return e.permute(1, 2, 0, 3).reshape(e.shape[1], self.dk, -1)
 
-    @staticmethod
-    def _msg_apply(u: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
-        """u: [n, h, K], e: [he, K, dk] -> [n, h, dk]."""
-        if e.shape[0] == 1:
-            return u @ e[0]
-        return (u.transpose(0, 1) @ e).transpose(0, 1)
+    def _columns(self, g: GraphBatch) -> torch.Tensor:
+        """[B, C, S] column of the relation-split source axis (source * n_ctx + context) that
+        slot k of target t reads; C * n_ctx (a dummy column) where the slot has no edge."""
+        key = ("cols", self.layout.kind, self.layout.neighbourhood, self.layout.convention)
+        if key not in g._cache:
+            ctx = self.slot_dir.view(1, 1, -1) + self.tgt_index[g.types].clamp_min(0).unsqueeze(-1)
+            col = self.nbr.unsqueeze(0) * self.n_ctx + ctx
+            g._cache[key] = torch.where(g.slot_mask(), col, torch.full_like(col, CELLS * self.n_ctx))
+        return g._cache[key]
 
     def _kvq(self, xs: tuple[torch.Tensor, ...]) -> torch.Tensor:
         """Type-sorted [k | v | q] rows [N, 3d]; zeros where a type has no such map."""
@@ -88,50 +112,57 @@ class HGTLayer(nn.Module):
                 ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """x: [B, C, d] -> ([B, C, d], attention [B, h, C, C] or None)."""
         b, c, d = x.shape
-        h, dk, n_slots = self.h, self.dk, len(self.offsets)
+        h, dk, n_slots, n_ctx = self.h, self.dk, self.nbr.shape[1], self.n_ctx
         perm, inv, counts = g.type_groups()
         xs = split_sorted(x.reshape(b * c, d), perm, counts)
-        kvq = self._kvq(xs).index_select(0, inv).view(b, 5, 5, 3 * d)
-        q = kvq[..., 2 * d:].unflatten(-1, (h, dk))                    # [B, 5, 5, h, dk]
-        kvp = F.pad(kvq[..., :2 * d], (0, 0, 1, 1, 1, 1))              # [B, 7, 7, 2d]
-        scale = 1.0 / math.sqrt(dk)
-        kv_slots = [kvp[:, 1 + dr:6 + dr, 1 + dc:6 + dc] for dr, dc in self.offsets]
-        scores = torch.stack([(q * s[..., :d].unflatten(-1, (h, dk))).sum(-1) for s in kv_slots], -1)
-        mask = g.slot_mask().view(b, 5, 5, 1, n_slots)
-        alpha = torch.softmax(scores.mul(scale).masked_fill(~mask, -1e9), -1) * mask  # [B, 5, 5, h, S]
-        u = torch.stack([alpha[..., k:k + 1] * s[..., d:].unflatten(-1, (h, dk))
-                         for k, s in enumerate(kv_slots)], 4)          # [B, 5, 5, h, S, dk]
-        u = u.view(b * c, h, n_slots, dk)
-        if self.slot_is_relation:
-            agg = self._msg_apply(u.view(b * c, h, n_slots * dk), self._messages(self.out.types[0]))
-            aggs = split_sorted(F.gelu(agg.reshape(b * c, d)), perm, counts)
+        kvq_sorted = self._kvq(xs)
+        kvq = kvq_sorted.index_select(0, inv).view(b, c, 3 * d)
+        # scores: one dense q k^T per (sample, head) (25 x 25, cheap), read at the S neighbour slots
+        qh = kvq[..., 2 * d:].view(b, c, h, dk).transpose(1, 2)             # [B, h, C, dk]
+        kh = kvq[..., :d].view(b, c, h, dk).transpose(1, 2)
+        sd = F.pad(qh @ kh.transpose(-1, -2), (0, 1))                        # [B, h, C, C + 1]
+        scores = sd.index_select(3, self.nbr.view(-1)).view(b, h, c, c, n_slots)
+        scores = scores.diagonal(0, 2, 3).transpose(2, 3) * (1.0 / math.sqrt(dk))  # [B, h, C, S]
+        mask = g.slot_mask().unsqueeze(1)                                    # [B, 1, C, S]
+        alpha = torch.softmax(scores.masked_fill(~mask, -1e9), -1) * mask    # [B, h, C, S]
+        # messages on the source side: m[b, h, s, ctx] = E[ctx_ids[type(s), ctx]] v_s
+        if self.src_shared:
+            vh = kvq[..., d:2 * d].view(b, c, h, dk).transpose(1, 2)         # [B, h, C, dk]
+            e = self._src_messages(self.src_types[0])                        # [he, dk, n_ctx*dk]
+            m = vh @ (e[0] if e.shape[0] == 1 else e.unsqueeze(0))           # [B, h, C, n_ctx*dk]
         else:
-            us = split_sorted(u, perm, counts)
-            rels = split_sorted(g.slot_rel.reshape(b * c, n_slots), perm, counts)
+            parts = []
+            for sigma, seg in enumerate(kvq_sorted.split(counts, 0)):
+                n = seg.shape[0]
+                if n == 0:
+                    continue
+                if self.kv.row[sigma] < 0:  # never a source
+                    parts.append(seg.new_zeros(n, h, n_ctx * dk))
+                    continue
+                v = seg[:, d:2 * d].reshape(n, h, dk)
+                e = self._src_messages(sigma)
+                parts.append(v @ e[0] if e.shape[0] == 1 else (v.transpose(0, 1) @ e).transpose(0, 1))
+            m = torch.cat(parts, 0).index_select(0, inv).view(b, c, h, n_ctx * dk).transpose(1, 2)
+        m = m.reshape(b, h, c * n_ctx, dk)
+        # aggregation: relation-split attention [B, h, C, C * n_ctx] @ messages
+        cols = self._columns(g).unsqueeze(1).expand(b, h, c, n_slots)
+        a_rel = alpha.new_zeros(b, h, c, c * n_ctx + 1).scatter(3, cols, alpha)[..., :c * n_ctx]
+        agg = (a_rel @ m).transpose(1, 2).reshape(b * c, d)                  # [B*C, d]
+        aggs = split_sorted(F.gelu(agg), perm, counts)
         outs = []
-        for tau in range(len(counts)):
-            n = counts[tau]
-            if n == 0:
+        for tau, a in enumerate(aggs):
+            if a.shape[0] == 0:
                 continue
             rr = self.out.row[tau]
             if rr < 0:  # never a target: no update
-                outs.append(x.new_zeros(n, d))
-                continue
-            if self.slot_is_relation:
-                a = aggs[tau]
+                outs.append(a.new_zeros(a.shape[0], d))
             else:
-                r = self.layout.n_local
-                idx = rels[tau].clamp_min(0).view(n, 1, n_slots, 1).expand(n, h, n_slots, dk)
-                bins = us[tau].new_zeros(n, h, r, dk).scatter_add(2, idx, us[tau])
-                a = F.gelu(self._msg_apply(bins.view(n, h, r * dk), self._messages(tau)).reshape(n, d))
-            outs.append(torch.addmm(self.out.bias[rr], a, self.out.weight[rr]))
+                outs.append(torch.addmm(self.out.bias[rr], a, self.out.weight[rr]))
         upd = torch.cat(outs, 0).index_select(0, inv).view(b, c, d)
         attn = None
         if return_attn:  # dense [B, h, C, C]: row = target, column = source
-            dense = alpha.new_zeros(b, c, h, c + 1)
-            idx = self.nbr.view(1, c, 1, n_slots).expand(b, c, h, n_slots)
-            dense.scatter_(3, idx, alpha.reshape(b, c, h, n_slots))
-            attn = dense[..., :c].transpose(1, 2)
+            idx = self.nbr.view(1, 1, c, n_slots).expand(b, h, c, n_slots)
+            attn = alpha.new_zeros(b, h, c, c + 1).scatter(3, idx, alpha)[..., :c]
         return x + upd, attn
 
 

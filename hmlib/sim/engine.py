@@ -68,7 +68,7 @@ BI_COLS = 20
 # per-boxel floats bf [E, NB, 8]: side L0 (0-3), AABB x0,y0,x1,y1 (4-7)
 BF_COLS = 8
 # per-env ints meta [E, 16]
-M_ND, M_NP, M_NS, M_NDB, M_NRIG, M_NTER, M_GX0, M_GY0, M_NOBJ, M_OFF_RIG, M_OFF_TER = range(11)
+M_ND, M_NP, M_NS, M_NDB, M_NRIG, M_NTER, M_GX0, M_GY0, M_NOBJ, M_OFF_RIG, M_OFF_TER, M_NG = range(12)
 META_COLS = 16
 # per-object ints oi [E, NOBJ, 4]: is_robot, n_surface, dynamic, self-collision count (state)
 OI_COLS = 4
@@ -267,12 +267,10 @@ def _point_pass(pt: ti.template(), ss: ti.template(), inc: ti.template(), e: int
         for j in range(n):
             code = inc[e, i, 1 + j]
             s = code >> 1
-            if code & 1 == 0:
-                fx -= ss[e, s, S_FX]
-                fy -= ss[e, s, S_FY]
-            else:
-                fx += ss[e, s, S_FX]
-                fy += ss[e, s, S_FY]
+            # branch-free: role a subtracts f, role b subtracts -f (both exact, as Eigen's -=/+=)
+            sgn = 1.0 - 2.0 * (code & 1)
+            fx -= sgn * ss[e, s, S_FX]
+            fy -= sgn * ss[e, s, S_FY]
         vx = pt[e, i, P_VS]
         vy = pt[e, i, P_VS + 1]
         fx += vx * (-DRAG)
@@ -318,87 +316,108 @@ def _point_pass(pt: ti.template(), ss: ti.template(), inc: ti.template(), e: int
 
 @ti.func
 def _contacts(pt: ti.template(), bi: ti.template(), bf: ti.template(), lists: ti.template(),
-              grid: ti.template(), oi: ti.template(), of: ti.template(), pairs: ti.template(),
-              e: int, nd: int, ndb: int, nobj: int, gx0: int, gy0: int) -> ti.i32:
-    """Step 1 of a substep: AABBs, broad phase, narrow phase, CF. Returns the instability verdict
-    of this substep's (start-of-substep) AABBs."""
+              grid: ti.template(), oi: ti.template(), grp: ti.template(), gf: ti.template(),
+              pairs: ti.template(), e: int, nd: int, ng: int, nobj: int, gx0: int,
+              gy0: int) -> ti.i32:
+    """Step 1 of a substep: AABBs, broad phase, narrow phase, CF (zeroed by the previous substep).
+    Returns the instability verdict of this substep's (start-of-substep) AABBs.
+
+    Broad phase: the dynamic surface boxels come in groups (one row of one object, contiguous in
+    the list); a pair of groups whose AABBs do not overlap is skipped as a whole (exact pruning:
+    the same boxel pairs are found as by testing all of them)."""
     inf = 1e300
     for o in range(nobj):
-        of[e, o, 0] = inf
-        of[e, o, 1] = inf
-        of[e, o, 2] = -inf
-        of[e, o, 3] = -inf
         oi[e, o, 3] = 0
-    for i in range(nd):
-        pt[e, i, P_CF] = 0.0
-        pt[e, i, P_CF + 1] = 0.0
-    for i in range(ndb):
-        B = lists[e, i]
-        c0 = bi[e, B, 0]
-        x0 = pt[e, c0, 0]
-        y0 = pt[e, c0, 1]
-        x1 = x0
-        y1 = y0
-        for k in range(1, 4):
-            c = bi[e, B, k]
-            x = pt[e, c, 0]
-            y = pt[e, c, 1]
-            x0 = ti.min(x0, x)
-            x1 = ti.max(x1, x)
-            y0 = ti.min(y0, y)
-            y1 = ti.max(y1, y)
-        bf[e, B, 4] = x0
-        bf[e, B, 5] = y0
-        bf[e, B, 6] = x1
-        bf[e, B, 7] = y1
-        o = bi[e, B, 16]
-        of[e, o, 0] = ti.min(of[e, o, 0], x0)
-        of[e, o, 1] = ti.min(of[e, o, 1], y0)
-        of[e, o, 2] = ti.max(of[e, o, 2], x1)
-        of[e, o, 3] = ti.max(of[e, o, 3], y1)
+    for g in range(ng):
+        gx0_ = inf
+        gy0_ = inf
+        gx1_ = -inf
+        gy1_ = -inf
+        for i in range(grp[e, g, 0], grp[e, g, 1]):
+            B = lists[e, i]
+            c0 = bi[e, B, 0]
+            x0 = pt[e, c0, 0]
+            y0 = pt[e, c0, 1]
+            x1 = x0
+            y1 = y0
+            for k in range(1, 4):
+                c = bi[e, B, k]
+                x = pt[e, c, 0]
+                y = pt[e, c, 1]
+                x0 = ti.min(x0, x)
+                x1 = ti.max(x1, x)
+                y0 = ti.min(y0, y)
+                y1 = ti.max(y1, y)
+            bf[e, B, 4] = x0
+            bf[e, B, 5] = y0
+            bf[e, B, 6] = x1
+            bf[e, B, 7] = y1
+            gx0_ = ti.min(gx0_, x0)
+            gy0_ = ti.min(gy0_, y0)
+            gx1_ = ti.max(gx1_, x1)
+            gy1_ = ti.max(gy1_, y1)
+        gf[e, g, 0] = gx0_
+        gf[e, g, 1] = gy0_
+        gf[e, g, 2] = gx1_
+        gf[e, g, 3] = gy1_
     # broad phase -> pairs (A, B, reps)
     npairs = 0
     cap = pairs.shape[1]
     gx = grid.shape[1]
     gy = grid.shape[2]
-    for i in range(ndb):
-        A = lists[e, i]
-        oA = bi[e, A, 16]
-        for j in range(i + 1, ndb):
-            B = lists[e, j]
-            oB = bi[e, B, 16]
+    for g1 in range(ng):
+        o1 = grp[e, g1, 2]
+        robot = oi[e, o1, 0]
+        for g2 in range(g1, ng):
             ok = True
-            if oA != oB:
-                ok = (of[e, oA, 0] <= of[e, oB, 2] and of[e, oB, 0] <= of[e, oA, 2]
-                      and of[e, oA, 1] <= of[e, oB, 3] and of[e, oB, 1] <= of[e, oA, 3])
-            if ok and _overlap(bf, e, A, B) != 0:
+            if g2 != g1:
+                ok = (gf[e, g1, 0] <= gf[e, g2, 2] and gf[e, g2, 0] <= gf[e, g1, 2]
+                      and gf[e, g1, 1] <= gf[e, g2, 3] and gf[e, g2, 1] <= gf[e, g1, 3])
+            if ok:
+                o2 = grp[e, g2, 2]
                 reps = 1
-                if oA == oB:
+                if o1 == o2:
                     reps = 2
-                    if oi[e, oA, 0] != 0:
-                        dr = ti.abs(bi[e, A, 17] - bi[e, B, 17])
-                        dc = ti.abs(bi[e, A, 18] - bi[e, B, 18])
-                        if dr > 1 or dc > 1:
-                            oi[e, oA, 3] += 2
-                if npairs < cap:
-                    pairs[e, npairs, 0] = A
-                    pairs[e, npairs, 1] = B
-                    pairs[e, npairs, 2] = reps
-                    npairs += 1
-        # static terrain through the grid of terrain cells
-        X0 = ti.max(int(ti.ceil(bf[e, A, 4] * 10.0 - 1.0 - 1e-6)) - gx0, 0)
-        X1 = ti.min(int(ti.floor(bf[e, A, 6] * 10.0 + 1e-6)) - gx0, gx - 1)
-        Y0 = ti.max(int(ti.ceil(bf[e, A, 5] * 10.0 - 1.0 - 1e-6)) - gy0, 0)
-        Y1 = ti.min(int(ti.floor(bf[e, A, 7] * 10.0 + 1e-6)) - gy0, gy - 1)
-        for X in range(X0, X1 + 1):
-            for Y in range(Y0, Y1 + 1):
-                T = grid[e, X, Y]
-                if T >= 0:
-                    if _overlap(bf, e, A, T) != 0 and npairs < cap:
-                        pairs[e, npairs, 0] = A
-                        pairs[e, npairs, 1] = T
-                        pairs[e, npairs, 2] = 1
-                        npairs += 1
+                for i in range(grp[e, g1, 0], grp[e, g1, 1]):
+                    A = lists[e, i]
+                    j0 = grp[e, g2, 0]
+                    if g2 == g1:
+                        j0 = i + 1
+                    for j in range(j0, grp[e, g2, 1]):
+                        B = lists[e, j]
+                        if _overlap(bf, e, A, B) != 0:
+                            if reps == 2 and robot != 0:
+                                dr = ti.abs(bi[e, A, 17] - bi[e, B, 17])
+                                dc = ti.abs(bi[e, A, 18] - bi[e, B, 18])
+                                if dr > 1 or dc > 1:
+                                    oi[e, o1, 3] += 2      # ordered pairs (A, B) and (B, A)
+                            if npairs < cap:
+                                pairs[e, npairs, 0] = A
+                                pairs[e, npairs, 1] = B
+                                pairs[e, npairs, 2] = reps
+                                npairs += 1
+        # static terrain through the grid of terrain cells (a group whose AABB misses every
+        # terrain cell is skipped)
+        GX0 = ti.max(int(ti.ceil(gf[e, g1, 0] * 10.0 - 1.0 - 1e-6)) - gx0, 0)
+        GX1 = ti.min(int(ti.floor(gf[e, g1, 2] * 10.0 + 1e-6)) - gx0, gx - 1)
+        GY0 = ti.max(int(ti.ceil(gf[e, g1, 1] * 10.0 - 1.0 - 1e-6)) - gy0, 0)
+        GY1 = ti.min(int(ti.floor(gf[e, g1, 3] * 10.0 + 1e-6)) - gy0, gy - 1)
+        if GX0 <= GX1 and GY0 <= GY1:
+            for i in range(grp[e, g1, 0], grp[e, g1, 1]):
+                A = lists[e, i]
+                X0 = ti.max(int(ti.ceil(bf[e, A, 4] * 10.0 - 1.0 - 1e-6)) - gx0, 0)
+                X1 = ti.min(int(ti.floor(bf[e, A, 6] * 10.0 + 1e-6)) - gx0, gx - 1)
+                Y0 = ti.max(int(ti.ceil(bf[e, A, 5] * 10.0 - 1.0 - 1e-6)) - gy0, 0)
+                Y1 = ti.min(int(ti.floor(bf[e, A, 7] * 10.0 + 1e-6)) - gy0, gy - 1)
+                for X in range(X0, X1 + 1):
+                    for Y in range(Y0, Y1 + 1):
+                        T = grid[e, X, Y]
+                        if T >= 0:
+                            if _overlap(bf, e, A, T) != 0 and npairs < cap:
+                                pairs[e, npairs, 0] = A
+                                pairs[e, npairs, 1] = T
+                                pairs[e, npairs, 2] = 1
+                                npairs += 1
     # narrow phase: test(A -> B) then test(B -> A), each applied reps times
     for q in range(npairs):
         for dirn in range(2):
@@ -433,11 +452,15 @@ def _contacts(pt: ti.template(), bi: ti.template(), bf: ti.template(), lists: ti
     return unstable
 
 
-@ti.kernel
-def _step_kernel(n_envs: int, per_chunk: int, n_iter: int,
-                 meta: _ARR, pt: _ARR, si: _ARR, sf: _ARR, ss: _ARR, inc: _ARR, bi: _ARR, bf: _ARR,
-                 lists: _ARR, grid: _ARR, oi: _ARR, of: _ARR, pairs: _ARR, viol: _ARR, sidx: _ARR,
-                 actions: _ARR, out_pos: _ARR, out_vel: _ARR, unstable_out: _ARR):
+_T = ti.template()
+
+
+@ti.func
+def _step_impl(n_envs: int, per_chunk: int, n_iter: int,
+               meta: _T, pt: _T, si: _T, sf: _T, ss: _T, inc: _T, bi: _T, bf: _T,
+               lists: _T, grid: _T, oi: _T, grp: _T, gf: _T, pairs: _T, viol: _T, sidx: _T,
+               actions: _T, out_pos: _T, out_vel: _T, unstable_out: _T):
+    """The step for every env; the loop over ``it`` is the kernel's parallel loop."""
     for it in range(n_iter):
         # Taichi's CPU backend hands out the range in chunks of 512 iterations: chunk q serves
         # envs q*per_chunk .. q*per_chunk+per_chunk-1 so that every thread gets work.
@@ -446,7 +469,7 @@ def _step_kernel(n_envs: int, per_chunk: int, n_iter: int,
         if slot < per_chunk and e < n_envs:
             nd = meta[e, M_ND]
             ns = meta[e, M_NS]
-            ndb = meta[e, M_NDB]
+            ng = meta[e, M_NG]
             nrig = meta[e, M_NRIG]
             nobj = meta[e, M_NOBJ]
             gx0 = meta[e, M_GX0]
@@ -468,7 +491,7 @@ def _step_kernel(n_envs: int, per_chunk: int, n_iter: int,
             for _sub in range(SUBSTEPS):
                 if unstable == 0:
                     # 1 contacts (and the instability verdict from the same AABBs)
-                    bad = _contacts(pt, bi, bf, lists, grid, oi, of, pairs, e, nd, ndb, nobj, gx0, gy0)
+                    bad = _contacts(pt, bi, bf, lists, grid, oi, grp, gf, pairs, e, nd, ng, nobj, gx0, gy0)
                     # 2 rest lengths
                     for s in range(ns):
                         a = si[e, s, 0]
@@ -478,11 +501,7 @@ def _step_kernel(n_envs: int, per_chunk: int, n_iter: int,
                         d = ti.sqrt(ux * ux + uy * uy)
                         ss[e, s, S_LEQ] = d + (ss[e, s, S_GOAL] - d) * CONVERGENCE
                     # 3 RK4
-                    for i in range(nd):
-                        pt[e, i, P_PS] = pt[e, i, P_POS]
-                        pt[e, i, P_PS + 1] = pt[e, i, P_POS + 1]
-                        pt[e, i, P_VS] = pt[e, i, P_VEL]
-                        pt[e, i, P_VS + 1] = pt[e, i, P_VEL + 1]
+                    # (stage state Ps = pos, Vs = vel was set at the end of the last substep)
                     _spring_pass(pt, si, sf, ss, e, ns)
                     _point_pass(pt, ss, inc, e, nd, 0)
                     _spring_pass(pt, si, sf, ss, e, ns)
@@ -560,6 +579,13 @@ def _step_kernel(n_envs: int, per_chunk: int, n_iter: int,
                         pt[e, i, P_VT + 1] = (y - pt[e, i, P_LAST + 1]) / DT
                         pt[e, i, P_LAST] = x
                         pt[e, i, P_LAST + 1] = y
+                        # ready for the next substep: RK4 stage 1 state, contact forces cleared
+                        pt[e, i, P_PS] = x
+                        pt[e, i, P_PS + 1] = y
+                        pt[e, i, P_VS] = pt[e, i, P_VEL]
+                        pt[e, i, P_VS + 1] = pt[e, i, P_VEL + 1]
+                        pt[e, i, P_CF] = 0.0
+                        pt[e, i, P_CF + 1] = 0.0
                     # 6 instability (stale AABBs of step 1)
                     if bad != 0:
                         unstable = 1
@@ -575,9 +601,9 @@ def _step_kernel(n_envs: int, per_chunk: int, n_iter: int,
                     out_vel[e, q, 1] = pt[e, i, P_VEL + 1]
 
 
-@ti.kernel
-def _reset_kernel(n_envs: int, mask: _ARR, pos0: _ARR, perm: _ARR, meta: _ARR, pt: _ARR, si: _ARR,
-                  sf: _ARR, ss: _ARR, bi: _ARR, bf: _ARR, lists: _ARR, grid: _ARR, err: _ARR):
+@ti.func
+def _reset_impl(n_envs: int, mask: _T, pos0: _T, perm: _T, meta: _T, pt: _T, si: _T,
+                sf: _T, ss: _T, bi: _T, bf: _T, lists: _T, grid: _T, err: _T):
     """Snapshot 0 for the envs with mask[e] != 0: pos from pos0 (scene order), zero velocities,
     pos_last = pos, rest lengths/goals = L0, static terrain AABBs and the terrain grid."""
     for e in range(n_envs):
@@ -637,9 +663,68 @@ def _reset_kernel(n_envs: int, mask: _ARR, pos0: _ARR, perm: _ARR, meta: _ARR, p
                     grid[e, X, Y] = B
 
 
+# Two instantiations of the same code: Taichi ndarrays (one compiled kernel for every Engine in the
+# process; data freed with the Engine) and Taichi fields (compile-time shapes make indexing cheaper,
+# ~25 % faster, but every Engine compiles its own kernel, a few seconds).
+@ti.kernel
+def _step_nd(n_envs: int, per_chunk: int, n_iter: int,
+             meta: _ARR, pt: _ARR, si: _ARR, sf: _ARR, ss: _ARR, inc: _ARR, bi: _ARR, bf: _ARR,
+             lists: _ARR, grid: _ARR, oi: _ARR, grp: _ARR, gf: _ARR, pairs: _ARR, viol: _ARR, sidx: _ARR,
+             actions: _ARR, out_pos: _ARR, out_vel: _ARR, unstable_out: _ARR):
+    _step_impl(n_envs, per_chunk, n_iter, meta, pt, si, sf, ss, inc, bi, bf, lists, grid, oi, grp, gf,
+               pairs, viol, sidx, actions, out_pos, out_vel, unstable_out)
+
+
+@ti.kernel
+def _step_field(n_envs: int, per_chunk: int, n_iter: int,
+                meta: _T, pt: _T, si: _T, sf: _T, ss: _T, inc: _T, bi: _T, bf: _T,
+                lists: _T, grid: _T, oi: _T, grp: _T, gf: _T, pairs: _T, viol: _T, sidx: _T,
+                actions: _ARR, out_pos: _ARR, out_vel: _ARR, unstable_out: _ARR):
+    _step_impl(n_envs, per_chunk, n_iter, meta, pt, si, sf, ss, inc, bi, bf, lists, grid, oi, grp, gf,
+               pairs, viol, sidx, actions, out_pos, out_vel, unstable_out)
+
+
+@ti.kernel
+def _reset_nd(n_envs: int, mask: _ARR, pos0: _ARR, perm: _ARR, meta: _ARR, pt: _ARR, si: _ARR,
+              sf: _ARR, ss: _ARR, bi: _ARR, bf: _ARR, lists: _ARR, grid: _ARR, err: _ARR):
+    _reset_impl(n_envs, mask, pos0, perm, meta, pt, si, sf, ss, bi, bf, lists, grid, err)
+
+
+@ti.kernel
+def _reset_field(n_envs: int, mask: _ARR, pos0: _ARR, perm: _T, meta: _T, pt: _T, si: _T,
+                 sf: _T, ss: _T, bi: _T, bf: _T, lists: _T, grid: _T, err: _ARR):
+    _reset_impl(n_envs, mask, pos0, perm, meta, pt, si, sf, ss, bi, bf, lists, grid, err)
+
+
 # --- host side -----------------------------------------------------------------------------------
-def _nd(dtype, shape) -> ti.Ndarray:
-    return ti.ndarray(dtype=dtype, shape=tuple(int(max(1, s)) for s in shape))
+class _Allocator:
+    """Allocates the engine's arrays as Taichi ndarrays or as fields of one SNode tree."""
+
+    def __init__(self, storage: str) -> None:
+        self.storage = storage
+        self._fb = ti.FieldsBuilder() if storage == "field" else None
+        self.tree = None
+        self._pending: list[tuple[object, np.ndarray]] = []
+
+    def __call__(self, dtype, shape, init: np.ndarray | None = None):
+        shape = tuple(int(max(1, d)) for d in shape)
+        if self._fb is None:
+            arr = ti.ndarray(dtype=dtype, shape=shape)
+            if init is not None:
+                arr.from_numpy(np.ascontiguousarray(init))
+            return arr
+        f = ti.field(dtype)
+        self._fb.dense(ti.axes(*range(len(shape))), shape).place(f)
+        if init is not None:
+            self._pending.append((f, init))
+        return f
+
+    def finalize(self) -> None:
+        if self._fb is not None:
+            self.tree = self._fb.finalize()
+            for f, init in self._pending:
+                f.from_numpy(np.ascontiguousarray(init))
+            self._pending.clear()
 
 
 class Engine:
@@ -651,15 +736,28 @@ class Engine:
 
     * ``pos``: [E, N_max, 2] float64 snapshot positions (scene point order), zeros past N_e
     * ``vel``: [E, N_max, 2] float64 snapshot RK4 velocities
+
+    ``storage``: "ndarray" (one kernel compiled per process, instant construction), "field"
+    (~25 % faster steps, but each Engine compiles its own kernel: a few seconds; call
+    :meth:`close` to free its memory) or "auto" (field from ``FIELD_MIN_ENVS`` envs up). Both run
+    the same code and give bit-identical results.
     """
 
     SEARCH_MARGIN_X = 12  # terrain grid margin in cells (Catcher offsets move the pegs by < 11)
     SEARCH_MARGIN_Y = 8
 
-    def __init__(self, scenes: Sequence, arch: str = "cpu", threads: int | None = None) -> None:
+    FIELD_MIN_ENVS = 64
+
+    def __init__(self, scenes: Sequence, arch: str = "cpu", threads: int | None = None,
+                 storage: str = "auto") -> None:
         scenes = list(scenes)
         if not scenes:
             raise ValueError("Engine needs at least one scene")
+        if storage not in ("auto", "field", "ndarray"):
+            raise ValueError(f"storage must be 'auto', 'field' or 'ndarray', got {storage!r}")
+        if storage == "auto":
+            storage = "field" if len(scenes) >= self.FIELD_MIN_ENVS else "ndarray"
+        self.storage = storage
         self.arch = backend.init(arch, threads)
         self.threads = backend.current()[1] or 1
         self.scenes = scenes
@@ -721,6 +819,8 @@ class Engine:
         bf[:, :, :4] = 1.0
         lists = np.zeros((E, NL), np.int32)
         oi = np.zeros((E, NOBJ, OI_COLS), np.int32)
+        NG = max(max(1, len(p["groups"])) for p in per)
+        grp = np.zeros((E, NG, 4), np.int32)
         for e, p in enumerate(per):
             meta[e, M_ND] = p["nd"]
             meta[e, M_NP] = p["n_pts"]
@@ -743,34 +843,31 @@ class Engine:
             lst = np.concatenate([p["dyn"], p["rig"], p["ter"]]).astype(np.int32)
             lists[e, : lst.size] = lst
             oi[e, : len(scenes[e].objects)] = p["oi"]
+            meta[e, M_NG] = len(p["groups"])
+            if len(p["groups"]):
+                grp[e, : len(p["groups"])] = p["groups"]
         self._dims = dict(NP=NP, ND=ND, NS=NS, NB=NB, KMAX=KMAX, NOBJ=NOBJ, NDB=NDB, GX=GX, GY=GY)
         max_pairs = NDB * (NDB - 1) // 2 + NDB * 25 + 1
-        self._meta = _nd(ti.i32, meta.shape)
-        self._meta.from_numpy(meta)
-        self._perm = _nd(ti.i32, perm.shape)
-        self._perm.from_numpy(perm)
-        self._sidx = _nd(ti.i32, sidx.shape)
-        self._sidx.from_numpy(sidx)
-        self._si = _nd(ti.i32, si.shape)
-        self._si.from_numpy(si)
-        self._sf = _nd(ti.f64, sf.shape)
-        self._sf.from_numpy(sf)
-        self._inc = _nd(ti.i32, inc.shape)
-        self._inc.from_numpy(inc)
-        self._bi = _nd(ti.i32, bi.shape)
-        self._bi.from_numpy(bi)
-        self._bf = _nd(ti.f64, bf.shape)
-        self._bf.from_numpy(bf)
-        self._lists = _nd(ti.i32, lists.shape)
-        self._lists.from_numpy(lists)
-        self._oi = _nd(ti.i32, oi.shape)
-        self._oi.from_numpy(oi)
-        self._of = _nd(ti.f64, (E, NOBJ, 4))
-        self._grid = _nd(ti.i32, (E, GX, GY))
-        self._pt = _nd(ti.f64, (E, NP, PT_COLS))
-        self._ss = _nd(ti.f64, (E, NS, SS_COLS))
-        self._pairs = _nd(ti.i32, (E, max_pairs, 3))
-        self._viol = _nd(ti.i32, (E, NS))
+        alloc = _Allocator(self.storage)
+        self._meta = alloc(ti.i32, meta.shape, meta)
+        self._perm = alloc(ti.i32, perm.shape, perm)
+        self._sidx = alloc(ti.i32, sidx.shape, sidx)
+        self._si = alloc(ti.i32, si.shape, si)
+        self._sf = alloc(ti.f64, sf.shape, sf)
+        self._inc = alloc(ti.i32, inc.shape, inc)
+        self._bi = alloc(ti.i32, bi.shape, bi)
+        self._bf = alloc(ti.f64, bf.shape, bf)
+        self._lists = alloc(ti.i32, lists.shape, lists)
+        self._oi = alloc(ti.i32, oi.shape, oi)
+        self._grp = alloc(ti.i32, grp.shape, grp)
+        self._gf = alloc(ti.f64, (E, NG, 4))
+        self._grid = alloc(ti.i32, (E, GX, GY))
+        self._pt = alloc(ti.f64, (E, NP, PT_COLS))
+        self._ss = alloc(ti.f64, (E, NS, SS_COLS))
+        self._pairs = alloc(ti.i32, (E, max_pairs, 3))
+        self._viol = alloc(ti.i32, (E, NS))
+        alloc.finalize()
+        self._alloc = alloc
         self._err = np.zeros(E, dtype=np.int32)
         self._perm_np = perm
         self._nd_np = meta[:, M_ND].copy()
@@ -826,6 +923,14 @@ class Engine:
         dyn = np.flatnonzero(surf & ~obj_fixed[bobj]).astype(np.int32)
         ter = np.flatnonzero(surf & obj_fixed[bobj]).astype(np.int32)
         rig = np.flatnonzero(np.asarray(sc.box_type) == RIGID).astype(np.int32)
+        # groups of the dynamic list: runs of the same (object, row) -> (start, end, object, row)
+        groups = []
+        for i, b in enumerate(dyn):
+            key = (int(bobj[b]), int(sc.box_cell[b, 0]))
+            if groups and (groups[-1][2], groups[-1][3]) == key:
+                groups[-1][1] = i + 1
+            else:
+                groups.append([i, i + 1, key[0], key[1]])
         oi = np.zeros((len(sc.objects), OI_COLS), np.int32)
         for k, o in enumerate(sc.objects):
             oi[k, 0] = int(o.is_robot)
@@ -838,7 +943,8 @@ class Engine:
         else:
             ter_cells = np.zeros((0, 2), np.int64)
         return dict(n_pts=n, nd=nd, ns=int(act_idx.size), nb=nb, kmax=kmax, perm=order, si=si, sf=sf,
-                    inc=inc, bi=bi, bL0=bL0, dyn=dyn, rig=rig, ter=ter, oi=oi, ter_cells=ter_cells)
+                    inc=inc, bi=bi, bL0=bL0, dyn=dyn, rig=rig, ter=ter, oi=oi, ter_cells=ter_cells,
+                    groups=np.asarray(groups, np.int32).reshape(-1, 4))
 
     # -- public API --------------------------------------------------------------------------------
     def reset(self, env_ids: Sequence[int] | np.ndarray | None = None,
@@ -865,7 +971,8 @@ class Engine:
                 self._pos0[e, :n] = p[:n]
         mask = np.zeros(E, dtype=np.int32)
         mask[ids] = 1
-        _reset_kernel(E, mask, self._pos0, self._perm, self._meta, self._pt, self._si, self._sf,
+        kernel = _reset_field if self.storage == "field" else _reset_nd
+        kernel(E, mask, self._pos0, self._perm, self._meta, self._pt, self._si, self._sf,
                       self._ss, self._bi, self._bf, self._lists, self._grid, self._err)
         if self._err[ids].any():
             bad = ids[self._err[ids] != 0]
@@ -891,11 +998,19 @@ class Engine:
             w = min(A, a.shape[1])
             buf[:, :w] = a[:, :w]
             a = buf
-        _step_kernel(E, self._per_chunk, self._n_iter, self._meta, self._pt, self._si, self._sf,
+        kernel = _step_field if self.storage == "field" else _step_nd
+        kernel(E, self._per_chunk, self._n_iter, self._meta, self._pt, self._si, self._sf,
                      self._ss, self._inc, self._bi, self._bf, self._lists, self._grid, self._oi,
-                     self._of, self._pairs, self._viol, self._sidx, a, self.pos, self.vel,
+                     self._grp, self._gf, self._pairs, self._viol, self._sidx, a, self.pos, self.vel,
                      self._unstable)
         return self._unstable.astype(bool)
+
+    def close(self) -> None:
+        """Free the Taichi memory of a field-storage Engine (ndarrays are freed by the GC)."""
+        tree = getattr(getattr(self, "_alloc", None), "tree", None)
+        if tree is not None:
+            self._alloc.tree = None
+            tree.destroy()
 
     def object_slice(self, env: int, name: str) -> slice:
         """Scene point range of object ``name`` in env ``env`` (e.g. ``pos[env, sl]``)."""

@@ -161,7 +161,7 @@ def task_view(scene: Any, ahead: float = 2.0, margin: float = 0.3) -> tuple[floa
     if len(under):
         y0 = min(y0, float(under[:, 1].min()) - 0.05)
         y1 = max(y1, float(under[:, 1].max()) + margin)
-    return x0, x1, y0, y1
+    return fit_aspect((x0, x1, y0, y1), max(1.0, (x1 - x0) / (y1 - y0)))  # never taller than wide
 
 
 def draw_scene(ax: Any, scene: Any, pos: np.ndarray | None = None,

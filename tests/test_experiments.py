@@ -1,0 +1,248 @@
+"""Runners end to end on the real simulator and models: files, columns, resume, refusals, learning."""
+import csv
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hmlib import experiments as ex
+from hmlib.config import get_profile
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = get_profile("smoke")
+ENV = dict(os.environ, HMLIB_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+
+
+def _cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "hmlib", *args], cwd=ROOT, env=ENV, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def _dirs(tmp: Path) -> list[str]:
+    return ["--results-dir", str(tmp / "results"), "--checkpoint-dir", str(tmp / "ck")]
+
+
+def _rows(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+# ----------------------------------------------------------------------------- bad arguments
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["train", "--task", "Jumper-v0", "--method", "hm-d"], "invalid choice"),
+    (["train", "--task", "Walker-v0", "--method", "mlp"], "invalid choice"),
+    (["train", "--task", "Walker-v0", "--method", "hm-d", "--profile", "huge"], "invalid choice"),
+    (["train", "--task", "Walker-v0", "--method", "hm-d", "--seed", "-1"], "must be >= 0"),
+    (["sweep", "--tasks", "Walker-v0", "Nope-v0"], "invalid choice"),
+])
+def test_bad_arguments_fail_before_any_work(tmp_path, args, needle):
+    out = _cli(*args, *_dirs(tmp_path), timeout=60)
+    assert out.returncode == 2
+    assert needle in out.stderr
+    assert not (tmp_path / "results").exists() and not (tmp_path / "ck").exists()
+
+
+def test_validate_api_errors():
+    with pytest.raises(ValueError, match="unknown task"):
+        ex.validate("Jumper-v0", "hm-d", 0, "smoke")
+    with pytest.raises(ValueError, match="unknown method"):
+        ex.validate("Walker-v0", "gnn", 0, "smoke")
+    with pytest.raises(ValueError, match="seed"):
+        ex.validate("Walker-v0", "hm-d", -3, "smoke")
+    with pytest.raises(ValueError, match="unknown profile"):
+        ex.validate("Walker-v0", "hm-d", 0, "giant")
+
+
+def test_transfer_without_training_is_refused(tmp_path):
+    out = _cli("transfer", "--task", "Walker-v0", "--method", "hm-d", "--profile", "smoke", *_dirs(tmp_path))
+    assert out.returncode == 2 and "needs a complete training run" in out.stderr
+
+
+def test_stable_rank():
+    assert ex.stable_rank(np.eye(4)) == pytest.approx(4.0)
+    assert ex.stable_rank(np.outer([1, 2, 3], [1, 0, 1])) == pytest.approx(1.0)
+    assert ex.stable_rank(np.zeros((3, 3))) == 0.0
+    a = np.diag([2.0, 1.0])
+    assert ex.stable_rank(a) == pytest.approx((4 + 1) / 4)
+
+
+# ----------------------------------------------------------------------------- smoke end to end
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    """train -> transfer -> attention at the smoke profile, Pusher-v0 / hm-d, in-process."""
+    tmp = tmp_path_factory.mktemp("smoke")
+    kw = dict(profile="smoke", results_dir=tmp / "results", checkpoint_dir=tmp / "ck", threads=1, progress=False)
+    train_csv = ex.train("Pusher-v0", "hm-d", 0, **kw)
+    transfer_csv = ex.transfer("Pusher-v0", "hm-d", 0, **kw)
+    kw.pop("progress")
+    att_csv = ex.attention("Pusher-v0", "hm-d", 0, **kw)
+    return tmp, train_csv, transfer_csv, att_csv
+
+
+def test_smoke_train_rows(smoke_run):
+    tmp, train_csv, _, _ = smoke_run
+    assert train_csv == tmp / "results" / "train" / "Pusher-v0" / "hm-d" / "seed0.csv"
+    rows = _rows(train_csv)
+    assert tuple(rows[0].keys()) == ex.RESULT_COLUMNS
+    evals = list(range(0, SMOKE.iterations + 1, SMOKE.eval_interval))
+    assert len(rows) == len(evals) * SMOKE.n_train_bodies
+    assert sorted({int(r["iteration"]) for r in rows}) == evals
+    assert {r["phase"] for r in rows} == {"train"} and {r["split"] for r in rows} == {"train"}
+    assert {r["profile"] for r in rows} == {"smoke"}
+    assert sorted({int(r["body"]) for r in rows}) == list(range(SMOKE.n_train_bodies))
+    batch = SMOKE.n_train_bodies * SMOKE.ppo.n_envs * SMOKE.ppo.n_steps
+    for r in rows:
+        assert int(r["env_steps"]) == int(r["iteration"]) * batch
+        assert np.isfinite(float(r["eval_return"])) and float(r["wall_s"]) >= 0
+    ck = tmp / "ck" / "smoke" / "Pusher-v0" / "hm-d" / "seed0"
+    assert (ck / "latest.pt").exists() and (ck / "best.pt").exists()
+    state = ex.load_checkpoint(ck / "latest.pt")  # weights_only=True
+    assert state["complete"] and state["iteration"] == SMOKE.iterations
+    assert state["task"] == "Pusher-v0" and state["method"] == "hm-d" and state["profile"] == "smoke"
+
+
+def test_smoke_transfer_rows(smoke_run):
+    _, _, transfer_csv, _ = smoke_run
+    rows = _rows(transfer_csv)
+    assert tuple(rows[0].keys()) == ex.RESULT_COLUMNS
+    evals = list(range(0, SMOKE.finetune_iterations + 1, SMOKE.eval_interval))
+    assert sorted({int(r["iteration"]) for r in rows}) == evals
+    assert len(rows) == len(evals) * SMOKE.n_unseen_bodies
+    assert {r["phase"] for r in rows} == {"finetune"} and {r["split"] for r in rows} == {"unseen"}
+    zero = [r for r in rows if r["iteration"] == "0"]
+    assert all(int(r["env_steps"]) == 0 for r in zero)  # zero-shot: before any update
+
+
+def test_zero_shot_uses_frozen_training_statistics(smoke_run):
+    tmp, _, _, _ = smoke_run
+    ck = tmp / "ck" / "smoke" / "Pusher-v0" / "hm-d" / "seed0"
+    trained = ex.load_checkpoint(ck / "latest.pt")["trainer"]["obs_norm"]
+    tuned = ex.load_checkpoint(ck / "finetune_latest.pt")["trainer"]["obs_norm"]
+    assert np.array_equal(trained["nodes"]["mean"].numpy(), tuned["nodes"]["mean"].numpy())
+    assert trained["globals"]["count"] == tuned["globals"]["count"]
+
+
+def test_smoke_attention_outputs(smoke_run):
+    tmp, _, _, att_csv = smoke_run
+    rows = _rows(att_csv)
+    assert tuple(rows[0].keys()) == ex.ATTENTION_COLUMNS
+    npz = np.load(att_csv.with_suffix(".npz"))
+    T = len(rows)
+    assert npz["attention"].shape == (T, 25, 25)
+    assert npz["body"].shape == (5, 5)
+    assert npz["robot_pos"].shape[:2] == (T, 2)
+    sr = np.array([float(r["stable_rank"]) for r in rows])
+    assert np.allclose(sr, npz["stable_rank"])
+    assert int(npz["peak_step"]) == int(sr.argmax()) and int(npz["valley_step"]) == int(sr.argmin())
+    assert np.all(sr >= 1.0 - 1e-9)
+    a = npz["attention"][0].astype(np.float64)
+    assert float(rows[0]["stable_rank"]) == pytest.approx(ex.stable_rank(a), rel=1e-4)
+
+
+def test_complete_run_is_skipped_and_mismatch_refused(smoke_run, tmp_path):
+    tmp, train_csv, _, _ = smoke_run
+    kw = dict(profile="smoke", results_dir=tmp / "results", checkpoint_dir=tmp / "ck", threads=1, progress=False)
+    before = train_csv.read_text()
+    ex.train("Pusher-v0", "hm-d", 0, resume=True, **kw)            # complete: nothing to do
+    assert train_csv.read_text() == before
+    with pytest.raises(ValueError, match="--resume"):
+        ex.train("Pusher-v0", "hm-d", 0, **kw)                     # would clobber a started run
+    with pytest.raises(ValueError, match="does not belong to this run.*iterations"):
+        ex.train("Pusher-v0", "hm-d", 0, resume=True, iterations=SMOKE.iterations + 2, **kw)
+    # a checkpoint of another method placed where hm-n's would be
+    src = tmp / "ck" / "smoke" / "Pusher-v0" / "hm-d" / "seed0"
+    dst = tmp_path / "ck" / "smoke" / "Pusher-v0" / "hm-n" / "seed0"
+    shutil.copytree(src, dst)
+    (dst / "train.json").unlink()
+    with pytest.raises(ValueError, match="method: checkpoint has 'hm-d'"):
+        ex.train("Pusher-v0", "hm-n", 0, resume=True, profile="smoke", results_dir=tmp_path / "results",
+                 checkpoint_dir=tmp_path / "ck", threads=1, progress=False)
+
+
+# ----------------------------------------------------------------------------- resume after SIGKILL
+
+
+def test_killed_run_resumes_to_identical_rows(tmp_path):
+    iters = 8  # eval every 2 (smoke): kill after the iteration-2 rows, while iterations 3.. run
+    args = ["train", "--task", "Walker-v0", "--method", "amorpheus", "--profile", "smoke", "--iterations",
+            str(iters), "--no-progress"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    csv_a = a / "results" / "train" / "Walker-v0" / "amorpheus" / "seed0.csv"
+    proc = subprocess.Popen([sys.executable, "-m", "hmlib", *args, *_dirs(a)], cwd=ROOT, env=ENV,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if csv_a.exists() and any(r["iteration"] == "2" for r in _rows(csv_a)):
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_rows = _rows(csv_a)
+    assert max(int(r["iteration"]) for r in killed_rows) < iters
+    out = _cli(*args, "--resume", *_dirs(a))
+    assert out.returncode == 0, out.stderr
+    out = _cli(*args, *_dirs(b))
+    assert out.returncode == 0, out.stderr
+    strip = [{k: v for k, v in r.items() if k != "wall_s"} for r in _rows(csv_a)]
+    ref = [{k: v for k, v in r.items() if k != "wall_s"} for r in _rows(b / "results" / "train" / "Walker-v0" /
+                                                                          "amorpheus" / "seed0.csv")]
+    assert len(ref) == (iters // SMOKE.eval_interval + 1) * SMOKE.n_train_bodies
+    assert strip == ref
+
+
+# ----------------------------------------------------------------------------- sweep
+
+
+@pytest.mark.slow
+def test_sweep_runs_skips_and_resumes(tmp_path):
+    base = ["sweep", "--profile", "smoke", "--tasks", "Pusher-v0", "--methods", "hm-n", "--no-progress",
+            *_dirs(tmp_path)]
+    out = _cli(*base, timeout=900)
+    assert out.returncode == 0, out.stdout + out.stderr
+    res = tmp_path / "results"
+    assert (res / "train" / "Pusher-v0" / "hm-n" / "seed0.csv").exists()
+    assert (res / "transfer" / "Pusher-v0" / "hm-n" / "seed0.csv").exists()
+    assert (res / "attention" / "Pusher-v0" / "hm-n" / "seed0.npz").exists()
+    again = _cli(*base, timeout=120)
+    assert again.returncode == 0 and "0 to run" in again.stdout
+
+
+# ----------------------------------------------------------------------------- learning
+
+
+@pytest.mark.slow
+def test_short_walker_run_learns():
+    """A short PPO run on a few Walker-v0 bodies lifts the mean deterministic evaluation return
+    clearly above the untrained policy's."""
+    import torch
+
+    from hmlib.config import PPOConfig
+    from hmlib.models import build
+    from hmlib.ppo import Evaluator, PPOTrainer, set_threads
+    from hmlib.sim import VecEnv
+
+    set_threads(2)
+    torch.manual_seed(0)
+    bodies = ex.robot_bodies("Walker-v0", "train", 3)
+    cfg = PPOConfig(n_envs=4, n_steps=64, n_epochs=4, minibatch_size=256, lr=1e-3, clip_coef=0.2)
+    env = VecEnv("Walker-v0", bodies, copies=cfg.n_envs, seed=0, threads=2)
+    model = build("amorpheus", env.global_dim)
+    trainer = PPOTrainer(env, model, bodies, cfg, seed=0)
+    ev = Evaluator(VecEnv("Walker-v0", bodies, copies=1, seed=1, threads=2), bodies, max_steps=200)
+    before = ev.evaluate(model, trainer.obs_norm).mean()
+    trainer.reset_envs(0)
+    for _ in range(30):
+        trainer.iterate()
+    after = ev.evaluate(model, trainer.obs_norm).mean()
+    assert after > before + 0.5, (before, after)
