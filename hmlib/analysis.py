@@ -11,7 +11,6 @@ Every function that can meet bad input raises ``ValueError`` with a message that
 """
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -1088,10 +1087,3 @@ def run_missing(params: Params, kind: str, *, dry_run: bool = False) -> list[tup
         raise RuntimeError(f"`python {' '.join(cmd[1:])}` failed with exit code {proc.returncode} "
                            f"(logs next to the checkpoints, checkpoints/{params.profile}/...)")
     return missing
-
-
-def summary_json(obj: Any) -> str:
-    """Compact JSON for notebook printouts."""
-    return json.dumps(obj, default=str, separators=(",", ":"))
-
-

@@ -57,6 +57,10 @@ class PPOConfig:
     and bodies, counted over non-empty cells only; each global feature on its own)."""
     norm_reward: bool = True
     """Scale rewards per body by the running std of that body's discounted return."""
+    node_stats: str = "kind"
+    """Node-feature statistics: "kind" = one mean/std per feature shared by all cells and bodies
+    (the design's default); "cell" = one per (cell slot, feature), shared by bodies (closer to the
+    original's per-dimension normalisation, which removes each cell's static offset from the COM)."""
     obs_clip: float = 10.0
     """Normalised observations are clipped to +-obs_clip."""
     reward_clip: float = 10.0

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import inspect
 import io
 import json
 import os
@@ -211,7 +212,15 @@ def _make_evaluator(task: str, bodies: Sequence[np.ndarray], profile: Profile, t
 
     k = _eval_episodes(task, profile)
     env = make_vecenv(task, bodies, copies=k, seed=EVAL_SEED, threads=threads, arch=arch)
-    return Evaluator(env, bodies, episodes=k, seed=EVAL_SEED, max_steps=profile.eval_max_steps)
+    options = None
+    if task == "Catcher-v0" and "options" in inspect.signature(env.reset).parameters:
+        # episode index j of every body gets the same offsets, drawn like Evogym from Random(EVAL_SEED + j)
+        from hmlib.sim.env import draw_catcher_offsets
+
+        offsets = np.array([draw_catcher_offsets(random.Random(EVAL_SEED + j)) for j in range(k)], dtype=np.int64)
+        options = {"catcher_offsets": np.tile(offsets, (len(bodies), 1))}  # env e = body e // k, episode e % k
+    return Evaluator(env, bodies, episodes=k, seed=EVAL_SEED, max_steps=profile.eval_max_steps,
+                     reset_options=options)
 
 
 def _bodies_tensor(bodies: Sequence[np.ndarray]) -> Any:
@@ -289,6 +298,12 @@ def _ppo_loop(stage: _Stage, trainer: Any, evaluator: Any, ident: dict[str, Any]
         best_mean, wall0 = float(resume_state["best_mean"]), float(resume_state["wall_s"])
     start = trainer.iteration
     t_start = time.perf_counter()
+    if resume_state is not None and bool(resume_state.get("complete")):
+        _status_write(stage.status, dict(kind=stage.kind, task=ident["task"], method=ident["method"], seed=seed,
+                                         profile=profile.name, iteration=start, iterations=stage.iterations,
+                                         complete=True, eval_mean=float(resume_state["eval_mean"]),
+                                         best_mean=best_mean, wall_s=wall0))
+        return
 
     def wall() -> float:
         return wall0 + time.perf_counter() - t_start
@@ -499,7 +514,7 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
     trained = load_checkpoint(src)
     _check_identity(trained, _ident("train", task, method, seed, prof,
                                     robot_bodies(task, "train", prof.n_train_bodies)), src)
-    from hmlib.ppo import ObsNormalizer, cell_masks
+    from hmlib.ppo import ObsNormalizer, cell_masks, deterministic_action
 
     the_body = robot_bodies(task, split, n_bodies)[body]
     _seed_everything(seed)
@@ -528,7 +543,7 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
             mats.append(a.numpy())
             ranks.append(stable_rank(a))
             positions.append(_robot_positions(env, obs))
-            action, _, _ = model.act(n, g, graph, deterministic=True)
+            action = deterministic_action(model, n, g, graph)
             obs, reward, terminated, truncated, _ = env.step(action.numpy().astype(np.float64))
             rewards.append(float(np.asarray(reward)[0]))
             if bool(np.asarray(terminated)[0] or np.asarray(truncated)[0]):

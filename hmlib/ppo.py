@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -90,8 +90,13 @@ class ObsNormalizer:
     clipped to +-clip, with empty cells set to exactly 0.
     """
 
-    def __init__(self, global_dim: int, clip: float = 10.0, eps: float = 1e-8, enabled: bool = True) -> None:
+    def __init__(self, global_dim: int, clip: float = 10.0, eps: float = 1e-8, enabled: bool = True,
+                 node_stats: str = "kind") -> None:
+        if node_stats not in ("kind", "cell"):
+            raise ValueError(f"node_stats must be 'kind' or 'cell', got {node_stats!r}")
+        self.node_stats = node_stats
         self.nodes = RunningMeanStd(NODE_DIM)
+        self.cells = [RunningMeanStd(NODE_DIM) for _ in range(N_CELLS)] if node_stats == "cell" else []
         self.globals = RunningMeanStd(global_dim)
         self.global_dim = int(global_dim)
         self.clip, self.eps, self.enabled = float(clip), float(eps), bool(enabled)
@@ -100,8 +105,17 @@ class ObsNormalizer:
         """nodes: [E, 25, 8]; globals_: [E, G]; cell_mask: [E, 25] bool (non-empty cells)."""
         if not self.enabled:
             return
-        self.nodes.update(np.asarray(nodes)[np.asarray(cell_mask, dtype=bool)])  # [M, 8]
+        nodes = np.asarray(nodes)
+        mask = np.asarray(cell_mask, dtype=bool)
+        self.nodes.update(nodes[mask])  # [M, 8]
+        for c, rms in enumerate(self.cells):
+            rms.update(nodes[mask[:, c], c])
         self.globals.update(np.asarray(globals_))
+
+    def _node_moments(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.node_stats == "cell":  # [25, 8]
+            return np.stack([r.mean for r in self.cells]), np.stack([r.var for r in self.cells])
+        return self.nodes.mean, self.nodes.var
 
     def normalize(self, nodes: np.ndarray, globals_: np.ndarray,
                   cell_mask: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
@@ -109,7 +123,8 @@ class ObsNormalizer:
         nodes = np.asarray(nodes, dtype=np.float64)
         globals_ = np.asarray(globals_, dtype=np.float64)
         if self.enabled:
-            n = np.clip((nodes - self.nodes.mean) / np.sqrt(self.nodes.var + self.eps), -self.clip, self.clip)
+            mean, var = self._node_moments()
+            n = np.clip((nodes - mean) / np.sqrt(var + self.eps), -self.clip, self.clip)
             g = np.clip((globals_ - self.globals.mean) / np.sqrt(self.globals.var + self.eps), -self.clip, self.clip)
         else:
             n, g = nodes, globals_
@@ -118,12 +133,17 @@ class ObsNormalizer:
 
     def state_dict(self) -> dict[str, Any]:
         return {"nodes": self.nodes.state_dict(), "globals": self.globals.state_dict(),
+                "cells": [r.state_dict() for r in self.cells], "node_stats": self.node_stats,
                 "global_dim": self.global_dim, "clip": self.clip, "eps": self.eps, "enabled": self.enabled}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if int(state["global_dim"]) != self.global_dim:
             raise ValueError(f"observation statistics are for {state['global_dim']} global features, "
                              f"this task has {self.global_dim}")
+        self.node_stats = state.get("node_stats", "kind")
+        self.cells = [RunningMeanStd(NODE_DIM) for _ in state.get("cells", [])]
+        for r, st in zip(self.cells, state.get("cells", [])):
+            r.load_state_dict(st)
         self.nodes.load_state_dict(state["nodes"])
         self.globals.load_state_dict(state["globals"])
         self.clip, self.eps, self.enabled = float(state["clip"]), float(state["eps"]), bool(state["enabled"])
@@ -299,7 +319,7 @@ class PPOTrainer:
         self.body_ids = torch.as_tensor(self.body_index, device=self.device)
         self.graph_env = self.graph_all[self.body_ids]                # per env [E, ...]
         self.obs_norm = obs_norm if obs_norm is not None else ObsNormalizer(
-            env.global_dim, cfg.obs_clip, cfg.norm_eps, enabled=cfg.norm_obs)
+            env.global_dim, cfg.obs_clip, cfg.norm_eps, enabled=cfg.norm_obs, node_stats=cfg.node_stats)
         self.freeze_obs = bool(freeze_obs)
         self.reward_scaler = RewardScaler(self.body_index, self.n_bodies, cfg.gamma, cfg.reward_clip,
                                           cfg.norm_eps, enabled=cfg.norm_reward)
@@ -453,17 +473,25 @@ class PPOTrainer:
 # ----------------------------------------------------------------------------- evaluation
 
 
+def deterministic_action(model: nn.Module, nodes: torch.Tensor, globals_: torch.Tensor, graph: Any) -> torch.Tensor:
+    """Mean action [B, 25]: the model's actor-only ``mean_action`` when it has one, else ``act``."""
+    fn = getattr(model, "mean_action", None)
+    if callable(fn):
+        return fn(nodes, globals_, graph)
+    return model.act(nodes, globals_, graph, deterministic=True)[0]
+
+
 class Evaluator:
     """Deterministic evaluation of a policy on a fixed set of bodies.
 
     One VecEnv with ``episodes`` copies per body; every env plays exactly one episode from a reset
-    with ``seed`` (same seed every call: Catcher's package offsets are fixed per episode index, so
-    evaluations are repeatable), mean actions, frozen observation statistics; the return is the
+    with ``seed`` and ``reset_options`` (the same every call, so evaluations are repeatable; Catcher:
+    ``{"catcher_offsets": [E, 2]}`` fixes the package offsets per episode index), mean actions, frozen observation statistics; the return is the
     sum of all (raw) rewards of the episode, capped at ``max_steps`` steps if given.
     """
 
     def __init__(self, env: Any, bodies: Sequence[np.ndarray], episodes: int = 1, seed: int = 12345,
-                 max_steps: int | None = None, reset_options: Callable[[Any], dict] | None = None) -> None:
+                 max_steps: int | None = None, reset_options: dict[str, Any] | None = None) -> None:
         self.env = env
         self.bodies = [np.asarray(b) for b in bodies]
         self.episodes = int(episodes)
@@ -481,13 +509,16 @@ class Evaluator:
         device = torch.device(device)
         model.eval()
         graph = _to_device(model.graphs(self.bodies), device)[torch.as_tensor(self.body_index, device=device)]
-        obs = self.env.reset(seed=self.seed)
+        if self.reset_options:
+            obs = self.env.reset(seed=self.seed, options=self.reset_options)
+        else:
+            obs = self.env.reset(seed=self.seed)
         E = self.env.num_envs
         ret = np.zeros(E)
         active = np.ones(E, dtype=bool)
         for _ in range(self.max_steps):
             n, g = obs_norm.normalize(obs.nodes, obs.globals, self.cell_mask)
-            action, _, _ = model.act(n.to(device), g.to(device), graph, deterministic=True)
+            action = deterministic_action(model, n.to(device), g.to(device), graph)
             obs, reward, terminated, truncated, _info = self.env.step(action.cpu().numpy().astype(np.float64))
             ret += np.where(active, np.asarray(reward, dtype=np.float64), 0.0)
             active &= ~(np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool))

@@ -292,14 +292,14 @@ def test_experiment_command_and_run_false(params, capsys):
 def test_experiment_command_parses_with_the_sweep(params):
     """The command line the notebooks build is accepted by the sweep's own parser (dry run)."""
     import subprocess
-    import sys
 
     cmd = A.experiment_command("transfer", A.Params("smoke", ("Walker-v0",), ("hm-d",), (0,), params.results_dir,
                                                     params.figures_dir, True))
     out = subprocess.run(cmd + ["--dry-run", "--checkpoint-dir", str(params.figures_dir / "ck")],
                          capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
-    assert "sweep smoke: 1 chains" in out.stdout
+    assert "hmlib train --task Walker-v0 --method hm-d --seed 0 --profile smoke" in out.stdout
+    assert "hmlib transfer --task Walker-v0" in out.stdout
 
 
 # ----------------------------------------------------------------------------- render

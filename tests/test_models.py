@@ -221,6 +221,7 @@ def test_empty_cells_never_updated_and_never_act():
     for method in METHODS:
         m = _model(method)
         g = m.graphs(bodies)
+        assert torch.equal(m.mean_action(nodes, glob, g), m.act(nodes, glob, g, deterministic=True)[0])
         for det in (True, False):
             a, lp, _ = m.act(nodes, glob, g, deterministic=det)
             assert (a[~g.act_mask] == 0).all()

@@ -204,3 +204,27 @@ def test_threads_from_env(monkeypatch):
         threads_from_env()
     monkeypatch.delenv("HMLIB_THREADS")
     assert threads_from_env(2) == 2
+
+
+def test_obs_normalizer_cell_mode_removes_each_slot_offset():
+    rng = np.random.default_rng(2)
+    E = 50
+    mask = np.ones((E, 25), dtype=bool)
+    mask[:, 24] = False
+    offset = np.linspace(-1, 1, 25)[None, :, None]                      # static position of each cell
+    nodes = (offset + 0.01 * rng.normal(size=(E, 25, 8))) * mask[..., None]
+    glob = rng.normal(size=(E, 2))
+    kind, cell = ObsNormalizer(2), ObsNormalizer(2, node_stats="cell")
+    for norm in (kind, cell):
+        norm.update(nodes, glob, mask)
+    nk, _ = kind.normalize(nodes, glob, mask)
+    nc, _ = cell.normalize(nodes, glob, mask)
+    # kind: one statistic, so the per-cell offsets dominate; cell: each slot ~ N(0, 1)
+    assert float(nk[:, :24].std(dim=0).mean()) < 0.1
+    assert float(nc[:, :24].std(dim=0).mean()) == pytest.approx(1.0, abs=0.1)
+    assert torch.all(nc[:, 24] == 0)
+    other = ObsNormalizer(2)
+    other.load_state_dict(cell.state_dict())
+    assert torch.equal(other.normalize(nodes, glob, mask)[0], nc)
+    with pytest.raises(ValueError, match="node_stats"):
+        ObsNormalizer(2, node_stats="body")

@@ -52,16 +52,21 @@ def param_table(global_dim: int = 2) -> list[dict[str, Any]]:
     return rows
 
 
-def _timed(fn, warmup: int, seconds: float) -> tuple[float, int]:
+def _timed(fn, warmup: int, seconds: float) -> tuple[float, float, float, int]:
+    """(wall s per call, best-of-calls wall s per call, process CPU s per call, calls); runs
+    >= 3 calls and >= ``seconds``. The best-of and CPU figures are less sensitive to other
+    processes sharing the CPU than the mean wall time."""
     for _ in range(warmup):
         fn()
-    n, t0 = 0, time.perf_counter()
+    n, t0, c0, best = 0, time.perf_counter(), time.process_time(), float("inf")
     while True:
+        t1 = time.perf_counter()
         fn()
+        best = min(best, time.perf_counter() - t1)
         n += 1
         dt = time.perf_counter() - t0
         if dt >= seconds and n >= 3:
-            return dt / n, n
+            return dt / n, best, (time.process_time() - c0) / n, n
 
 
 def bench(method: str, batch: int = 170, infer_batch: int = 240, global_dim: int = 2, bodies: int = 15,
@@ -103,12 +108,16 @@ def bench(method: str, batch: int = 170, infer_batch: int = 240, global_dim: int
     def infer_step() -> None:
         ac.act(inodes, iglob, igraph)
 
-    t_train, n_train = _timed(train_step, warmup, seconds)
-    t_inf, n_inf = _timed(infer_step, warmup, seconds)
+    t_train, b_train, c_train, n_train = _timed(train_step, warmup, seconds)
+    t_inf, b_inf, c_inf, n_inf = _timed(infer_step, warmup, seconds)
     return {"method": method, "batch": batch, "params": ac.n_params(),
             "train_samples_per_s": round(batch / t_train, 1), "train_ms_per_step": round(1e3 * t_train, 2),
             "infer_batch": infer_batch, "infer_samples_per_s": round(infer_batch / t_inf, 1),
-            "infer_ms_per_step": round(1e3 * t_inf, 2), "threads": torch.get_num_threads(),
+            "infer_ms_per_step": round(1e3 * t_inf, 2),
+            "best_train_samples_per_s": round(batch / b_train, 1),
+            "best_infer_samples_per_s": round(infer_batch / b_inf, 1),
+            "train_cpu_ms_per_step": round(1e3 * c_train, 2), "infer_cpu_ms_per_step": round(1e3 * c_inf, 2),
+            "threads": torch.get_num_threads(),
             "global_dim": global_dim, "bodies": bodies, "torch": torch.__version__,
             "iters": [n_train, n_inf]}
 

@@ -31,6 +31,7 @@ class TypedLinear(nn.Module):
     def sorted_forward(self, segments: Sequence[torch.Tensor]) -> torch.Tensor:
         """segments[t]: [n_t, ..., d_in] rows of type t (type-sorted order) -> [sum n_t, ..., d_out]."""
         outs = []
+        ws, bs = self.unbound()
         for t, seg in enumerate(segments):
             if seg.shape[0] == 0:
                 continue
@@ -38,10 +39,15 @@ class TypedLinear(nn.Module):
             if r < 0:
                 outs.append(seg.new_zeros(*seg.shape[:-1], self.d_out))
             elif seg.dim() == 2:
-                outs.append(torch.addmm(self.bias[r], seg, self.weight[r]))
+                outs.append(torch.addmm(bs[r], seg, ws[r]))
             else:
-                outs.append(seg @ self.weight[r] + self.bias[r])
+                outs.append(seg @ ws[r] + bs[r])
         return torch.cat(outs, 0)
+
+    def unbound(self) -> tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]]:
+        """Per-type weight and bias views (``unbind``: one backward op, not one zero-filled
+        gradient per indexed type)."""
+        return self.weight.unbind(0), self.bias.unbind(0)
 
 
 def split_sorted(x_flat: torch.Tensor, perm: torch.Tensor, counts: list[int]) -> tuple[torch.Tensor, ...]:

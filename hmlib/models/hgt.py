@@ -52,7 +52,9 @@ class HGTLayer(nn.Module):
         std = math.sqrt(2.0 / (2 * self.dk))  # Xavier normal per d_k x d_k matrix
         nn.init.normal_(self.msg, 0.0, std)
         self.register_buffer("groups", torch.from_numpy(layout.groups.clip(min=0)), persistent=False)
-        self.register_buffer("nbr", torch.from_numpy(slot_neighbours(layout.neighbourhood)), persistent=False)
+        nbr = torch.from_numpy(slot_neighbours(layout.neighbourhood))      # [C, S], C = outside the grid
+        self.register_buffer("nbr", nbr, persistent=False)
+        self.register_buffer("nbr0", torch.where(nbr == CELLS, 0, nbr), persistent=False)  # safe index
         # source-side messages: a source s sends E[edge(t, s)] v_s, and edge(t, s) depends only on
         # the source type and a "context" of the target: (direction if the kind uses it) x
         # (target type if the kind uses it). ctx_ids[src type, context] = global edge-type id.
@@ -84,28 +86,28 @@ class HGTLayer(nn.Module):
 
     def _columns(self, g: GraphBatch) -> torch.Tensor:
         """[B, C, S] column of the relation-split source axis (source * n_ctx + context) that
-        slot k of target t reads; C * n_ctx (a dummy column) where the slot has no edge."""
+        slot k of target t reads; 0 where the slot has no edge (its attention weight is 0)."""
         key = ("cols", self.layout.kind, self.layout.neighbourhood, self.layout.convention)
         if key not in g._cache:
             ctx = self.slot_dir.view(1, 1, -1) + self.tgt_index[g.types].clamp_min(0).unsqueeze(-1)
             col = self.nbr.unsqueeze(0) * self.n_ctx + ctx
-            g._cache[key] = torch.where(g.slot_mask(), col, torch.full_like(col, CELLS * self.n_ctx))
+            g._cache[key] = torch.where(g.slot_mask(), col, torch.zeros_like(col))
         return g._cache[key]
 
     def _kvq(self, xs: tuple[torch.Tensor, ...]) -> torch.Tensor:
         """Type-sorted [k | v | q] rows [N, 3d]; zeros where a type has no such map."""
         d, parts = self.d, []
+        (wkv, bkv), (wq, bq) = self.kv.unbound(), self.q.unbound()
         for tau, seg in enumerate(xs):
             if seg.shape[0] == 0:
                 continue
             rs, rt = self.kv.row[tau], self.q.row[tau]
             if rs >= 0 and rt >= 0:
-                w = torch.cat([self.kv.weight[rs], self.q.weight[rt]], 1)
-                parts.append(torch.addmm(torch.cat([self.kv.bias[rs], self.q.bias[rt]]), seg, w))
+                parts.append(torch.addmm(torch.cat([bkv[rs], bq[rt]]), seg, torch.cat([wkv[rs], wq[rt]], 1)))
             elif rs >= 0:
-                parts.append(F.pad(torch.addmm(self.kv.bias[rs], seg, self.kv.weight[rs]), (0, d)))
+                parts.append(F.pad(torch.addmm(bkv[rs], seg, wkv[rs]), (0, d)))
             else:
-                parts.append(F.pad(torch.addmm(self.q.bias[rt], seg, self.q.weight[rt]), (2 * d, 0)))
+                parts.append(F.pad(torch.addmm(bq[rt], seg, wq[rt]), (2 * d, 0)))
         return torch.cat(parts, 0)
 
     def forward(self, x: torch.Tensor, g: GraphBatch, return_attn: bool = False
@@ -116,18 +118,16 @@ class HGTLayer(nn.Module):
         perm, inv, counts = g.type_groups()
         xs = split_sorted(x.reshape(b * c, d), perm, counts)
         kvq_sorted = self._kvq(xs)
-        kvq = kvq_sorted.index_select(0, inv).view(b, c, 3 * d)
+        kvq = kvq_sorted.index_select(0, inv).view(b, c, 3, h, dk)
+        kh, vh, qh = kvq.permute(2, 0, 3, 1, 4).contiguous().unbind(0)      # [B, h, C, dk] each
         # scores: one dense q k^T per (sample, head) (25 x 25, cheap), read at the S neighbour slots
-        qh = kvq[..., 2 * d:].view(b, c, h, dk).transpose(1, 2)             # [B, h, C, dk]
-        kh = kvq[..., :d].view(b, c, h, dk).transpose(1, 2)
-        sd = F.pad(qh @ kh.transpose(-1, -2), (0, 1))                        # [B, h, C, C + 1]
-        scores = sd.index_select(3, self.nbr.view(-1)).view(b, h, c, c, n_slots)
-        scores = scores.diagonal(0, 2, 3).transpose(2, 3) * (1.0 / math.sqrt(dk))  # [B, h, C, S]
+        sd = qh @ kh.transpose(-1, -2)                                       # [B, h, C, C]
+        nbr0 = self.nbr0.view(1, 1, c, n_slots).expand(b, h, c, n_slots)
+        scores = sd.gather(3, nbr0) * (1.0 / math.sqrt(dk))                  # [B, h, C, S]
         mask = g.slot_mask().unsqueeze(1)                                    # [B, 1, C, S]
         alpha = torch.softmax(scores.masked_fill(~mask, -1e9), -1) * mask    # [B, h, C, S]
         # messages on the source side: m[b, h, s, ctx] = E[ctx_ids[type(s), ctx]] v_s
         if self.src_shared:
-            vh = kvq[..., d:2 * d].view(b, c, h, dk).transpose(1, 2)         # [B, h, C, dk]
             e = self._src_messages(self.src_types[0])                        # [he, dk, n_ctx*dk]
             m = vh @ (e[0] if e.shape[0] == 1 else e.unsqueeze(0))           # [B, h, C, n_ctx*dk]
         else:
@@ -146,23 +146,13 @@ class HGTLayer(nn.Module):
         m = m.reshape(b, h, c * n_ctx, dk)
         # aggregation: relation-split attention [B, h, C, C * n_ctx] @ messages
         cols = self._columns(g).unsqueeze(1).expand(b, h, c, n_slots)
-        a_rel = alpha.new_zeros(b, h, c, c * n_ctx + 1).scatter(3, cols, alpha)[..., :c * n_ctx]
+        a_rel = alpha.new_zeros(b, h, c, c * n_ctx).scatter_add(3, cols, alpha)  # alpha = 0 off the edges
         agg = (a_rel @ m).transpose(1, 2).reshape(b * c, d)                  # [B*C, d]
         aggs = split_sorted(F.gelu(agg), perm, counts)
-        outs = []
-        for tau, a in enumerate(aggs):
-            if a.shape[0] == 0:
-                continue
-            rr = self.out.row[tau]
-            if rr < 0:  # never a target: no update
-                outs.append(a.new_zeros(a.shape[0], d))
-            else:
-                outs.append(torch.addmm(self.out.bias[rr], a, self.out.weight[rr]))
-        upd = torch.cat(outs, 0).index_select(0, inv).view(b, c, d)
+        upd = self.out.sorted_forward(aggs).index_select(0, inv).view(b, c, d)  # 0 for non-targets
         attn = None
         if return_attn:  # dense [B, h, C, C]: row = target, column = source
-            idx = self.nbr.view(1, 1, c, n_slots).expand(b, h, c, n_slots)
-            attn = alpha.new_zeros(b, h, c, c + 1).scatter(3, idx, alpha)[..., :c]
+            attn = alpha.new_zeros(b, h, c, c).scatter_add(3, nbr0, alpha)
         return x + upd, attn
 
 

@@ -84,6 +84,11 @@ class ActorCritic(nn.Module):
             action = (mu + self.log_std.exp() * noise) * graph.act_mask
         return action, self._log_prob(mu, action, graph), self.value(nodes, globals_, graph)
 
+    def mean_action(self, nodes: torch.Tensor, globals_: torch.Tensor, graph: GraphBatch) -> torch.Tensor:
+        """[B, 25] deterministic action (the Gaussian mean, 0 off the actuators); actor only."""
+        self._check(nodes, globals_, graph)
+        return self._mean(nodes, globals_, graph)
+
     def evaluate_actions(self, nodes: torch.Tensor, globals_: torch.Tensor, graph: GraphBatch,
                          action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(log_prob [B], entropy [B], value [B]) of ``action`` [B, 25] (non-actuator entries ignored)."""

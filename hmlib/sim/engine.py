@@ -519,9 +519,9 @@ def _step_impl(n_envs: int, per_chunk: int, n_iter: int,
                         uy = pt[e, a, P_POS + 1] - pt[e, b, P_POS + 1]
                         d = ti.sqrt(ux * ux + uy * uy)
                         L0 = sf[e, s, 0]
-                        stress = d / L0
                         mag = 0.0
                         hit = False
+                        stress = d / L0
                         if stress > PBD_HI:
                             mag = (d - L0 * PBD_HI) / (d * 2)
                             hit = True
@@ -555,9 +555,9 @@ def _step_impl(n_envs: int, per_chunk: int, n_iter: int,
                             uy = pt[e, a, P_POS + 1] - pt[e, b, P_POS + 1]
                             d = ti.sqrt(ux * ux + uy * uy)
                             L0 = bf[e, B, k]
-                            stress = d / L0
                             mag = 0.0
                             hit = False
+                            stress = d / L0
                             if not stress < RIGID_HI:
                                 mag = (d - L0 * RIGID_HI) / (d * 2)
                                 hit = True
@@ -571,6 +571,7 @@ def _step_impl(n_envs: int, per_chunk: int, n_iter: int,
                                 pt[e, a, P_POS + 1] -= cy
                                 pt[e, b, P_POS] += cx
                                 pt[e, b, P_POS + 1] += cy
+
                     # 5 true velocity
                     for i in range(nd):
                         x = pt[e, i, P_POS]
