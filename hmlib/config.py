@@ -131,9 +131,9 @@ PAPER = Profile(
 # Sized from `python -m hmlib bench train --profile cpu` (see the README table).
 CPU = Profile(
     name="cpu",
-    ppo=PPOConfig(n_envs=2, n_steps=128, n_epochs=2, minibatch_size=512, lr=3e-4, clip_coef=0.2),
-    n_train_bodies=15, n_unseen_bodies=10, iterations=60, eval_interval=10,
-    finetune_iterations=30, seeds=(0,), catcher_eval_episodes=2,
+    ppo=PPOConfig(n_envs=2, n_steps=128, n_epochs=2, minibatch_size=256, lr=3e-4, clip_coef=0.2),
+    n_train_bodies=15, n_unseen_bodies=10, iterations=30, eval_interval=5,
+    finetune_iterations=15, seeds=(0,), catcher_eval_episodes=2,
 )
 
 SMOKE = Profile(

@@ -174,6 +174,12 @@ def test_bad_inputs_raise():
         eng.reset([3])
     with pytest.raises(ValueError):
         eng.reset([0], pos0=[np.zeros((2, 2))])
+    far = sc.pos0.copy()
+    far[sc.fixed] += np.array([0.0, 5.0])        # terrain moved 50 cells up: off the terrain grid
+    with pytest.raises(ValueError, match="terrain"):
+        eng.reset([0], pos0=[far])
+    with pytest.raises(ValueError):
+        Engine([sc], storage="gpu-memory")
 
 
 def test_field_and_ndarray_storage_agree_bit_for_bit():
@@ -186,3 +192,21 @@ def test_field_and_ndarray_storage_agree_bit_for_bit():
     np.testing.assert_array_equal(eng_a.pos, eng_b.pos)
     np.testing.assert_array_equal(eng_a.vel, eng_b.vel)
     eng_b.close()
+
+
+def test_backend_init_is_idempotent_and_checks_input(monkeypatch):
+    from hmlib.sim import backend
+
+    assert backend.init("cpu") == "cpu"
+    assert backend.init("cpu") == "cpu"
+    arch, threads = backend.current()
+    assert arch == "cpu" and threads >= 1
+    with pytest.raises(ValueError):
+        backend.init("tpu")
+    with pytest.raises(ValueError):
+        backend.init("cpu", threads=0)
+    monkeypatch.setenv("HMLIB_THREADS", "two")
+    with pytest.raises(ValueError):
+        backend.default_threads()
+    monkeypatch.setenv("HMLIB_THREADS", "3")
+    assert backend.default_threads() == 3

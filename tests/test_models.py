@@ -338,3 +338,44 @@ def test_gradients_reach_every_parameter():
         (lp.sum() + v.sum()).backward()
         missing = [n for n, p in m.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
         assert not missing, f"{method}: no gradient for {missing}"
+
+
+def test_bench_and_params_commands_print_json_last(capsys):
+    import json
+
+    from hmlib.bench.model import bench
+    from hmlib.cli import main
+
+    row = bench("hm-d", batch=8, infer_batch=8, bodies=3, seconds=0.0, warmup=1)
+    for key in ("method", "batch", "params", "train_samples_per_s", "infer_samples_per_s", "threads"):
+        assert key in row
+    assert row["train_samples_per_s"] > 0 and row["params"] == build("hm-d", 2).n_params()
+    assert main(["params"]) == 0
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(last["params"]) == set(METHODS) and last["params"]["amorpheus"] == 798_466
+    assert main(["bench", "model", "--method", "amorpheus", "--batch", "4", "--infer-batch", "4",
+                 "--seconds", "0", "--warmup", "0", "--threads", "1"]) == 0
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert last["method"] == "amorpheus" and last["batch"] == 4 and last["threads"] == 1
+
+
+@pytest.mark.parametrize("method", ["hm-n"])
+def test_training_step_is_deterministic(method):
+    torch.set_num_threads(2)
+    try:
+        results = []
+        for _ in range(2):
+            torch.manual_seed(11)
+            m = build(method, 2)
+            opt = torch.optim.Adam(m.parameters(), lr=1e-3)
+            g = m.graphs(_bodies())[[0, 1, 2, 3, 2, 1]]
+            nodes, glob = _inputs(6)
+            for _ in range(1):
+                lp, _, v = m.evaluate_actions(nodes, glob, g, torch.ones(6, 25))
+                opt.zero_grad()
+                (v.pow(2).mean() - lp.mean()).backward()
+                opt.step()
+            results.append(torch.cat([p.detach().flatten() for p in m.parameters()]))
+        assert torch.equal(results[0], results[1])
+    finally:
+        torch.set_num_threads(1)

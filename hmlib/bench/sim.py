@@ -3,7 +3,9 @@
 Random 5x5 bodies (``hmlib.morphology.sample_body``, seeded) and uniform random actions in
 [0.6, 1.6]. ``--scope engine`` (default) times ``Engine.step`` alone (full physics: 30 substeps per
 env step); ``--scope vecenv`` times ``VecEnv.step`` (task observations, rewards, auto-reset
-included). Warm-up steps (kernel compilation included) are not timed. Envs that go unstable are
+included). Warm-up steps (kernel compilation included) are not timed. Besides the wall-clock
+rate, ``cpu_us_per_env_step`` gives this process's CPU time per env step (all threads), which
+other processes competing for the cores do not inflate much. Envs that go unstable are
 reset outside the timed region (engine scope). The last line is one JSON object; env_steps_per_s
 is the median over ``--repeats``.
 """
@@ -58,18 +60,25 @@ def _bench_engine(args: argparse.Namespace, bodies: list[np.ndarray]) -> tuple[l
             eng.reset(np.flatnonzero(bad))
     setup_s = time.perf_counter() - t0
     rates = []
+    cpu = 0.0
     for _ in range(args.repeats):
         elapsed = 0.0
         for t in range(args.steps):
             a = acts[args.warmup + t]
             t1 = time.perf_counter()
+            c1 = time.process_time()
             bad = eng.step(a)
             elapsed += time.perf_counter() - t1
+            cpu += time.process_time() - c1
             if bad.any():
                 resets += int(bad.sum())
                 eng.reset(np.flatnonzero(bad))
         rates.append(args.batch * args.steps / elapsed)
-    extra = {"setup_s": round(setup_s, 3), "unstable_resets": resets,
+    eng.close()
+    extra = {"setup_s": round(setup_s, 3), "unstable_resets": resets, "storage": eng.storage,
+             # CPU seconds of this process (all threads) per env step: insensitive to other
+             # processes competing for the cores, unlike the wall-clock rate
+             "cpu_us_per_env_step": round(cpu / (args.batch * args.steps * args.repeats) * 1e6, 2),
              "points_per_env": float(np.mean(eng.n_points)),
              "dynamic_points_per_env": float(np.mean([int((~s.fixed).sum()) for s in scenes]))}
     return rates, extra
@@ -89,12 +98,16 @@ def _bench_vecenv(args: argparse.Namespace, bodies: list[np.ndarray]) -> tuple[l
         env.step(acts[t], raw=True)
     setup_s = time.perf_counter() - t0
     rates = []
+    c0 = time.process_time()
     for _ in range(args.repeats):
         t1 = time.perf_counter()
         for t in range(args.steps):
             env.step(acts[args.warmup + t], raw=True)
         rates.append(E * args.steps / (time.perf_counter() - t1))
-    return rates, {"setup_s": round(setup_s, 3), "num_envs": E}
+    cpu = time.process_time() - c0
+    env.close()
+    return rates, {"setup_s": round(setup_s, 3), "num_envs": E,
+                   "cpu_us_per_env_step": round(cpu / (E * args.steps * args.repeats) * 1e6, 2)}
 
 
 def run(args: argparse.Namespace) -> int:

@@ -9,10 +9,17 @@ HGT layer (one per ``n_layers``), per target t and head:
     agg_t    = sum_s alpha_ts E[edge(t, s)] v_s     (edge-type message matrices, d_k x d_k)
     x_t     <- x_t + A[tau(t)] GELU(concat_heads agg_t)
 Non-target cells are never updated. Type-specific maps (K, Q, V, A, input encoder) are applied by
-each cell's TRUE type with grouped matmuls over the type-sorted cells of the whole batch.
-The aggregation uses linearity: agg_t = sum_r E_r (sum_{s: edge(t,s)=r} alpha_ts v_s), i.e. one
-batched matmul of the relation-split attention [B*h, C*R, C] with v, then one matmul per target
-type with the stacked [R*d_k, d_k] message matrices of that type.
+each cell's TRUE type with grouped matmuls over the type-sorted cells of the whole batch (one
+matmul per type, K|V|Q fused).
+
+Implementation (dense, batched, no loop over samples or cells): each target has S = 4 (or 8)
+neighbour slots, one per direction. Scores: one q k^T per sample and head (25 x 25) read at the
+slots. Messages are formed on the source side: edge(t, s) depends only on the source's type and a
+"context" of the target (its direction from the source for D; its type for N; both for ND), so
+each source computes m[s, ctx] = E[edge(ctx, type(s))] v_s for its n_ctx contexts (one matmul per
+source type, or one for all when the kind ignores the source type, as D does). The aggregate is
+one batched matmul of the relation-split attention [B*h, C, C*n_ctx] (alpha placed at column
+source * n_ctx + context) with m [B*h, C*n_ctx, d_k].
 """
 from __future__ import annotations
 
@@ -32,10 +39,8 @@ class HGTLayer(nn.Module):
     """One HGT layer; see the module docstring. ``per_head_messages``: one E per (edge type, head)
     instead of one shared by the heads (the original shares them).
 
-    Neighbours are handled as S = 4 (or 8) slots per target, one per direction: scores come from
-    one dense q k^T per sample and head (25 x 25, cheap) read at the S slots; one gather brings
-    the neighbours' values next to each target ([B, C, S, h, d_k]). Parameters: kv [source types, d, 2d], q and out
-    [target types, d, d] (TypedLinear), msg [edge types, 1 or h, d_k, d_k]."""
+    Parameters: kv [source types, d, 2d], q and out [target types, d, d] (TypedLinear),
+    msg [edge types, 1 or h, d_k, d_k]."""
 
     def __init__(self, layout: RelationLayout, d_model: int = 128, heads: int = 2,
                  per_head_messages: bool = False):
@@ -51,7 +56,6 @@ class HGTLayer(nn.Module):
         self.msg = nn.Parameter(torch.empty(layout.n_global, he, self.dk, self.dk))
         std = math.sqrt(2.0 / (2 * self.dk))  # Xavier normal per d_k x d_k matrix
         nn.init.normal_(self.msg, 0.0, std)
-        self.register_buffer("groups", torch.from_numpy(layout.groups.clip(min=0)), persistent=False)
         nbr = torch.from_numpy(slot_neighbours(layout.neighbourhood))      # [C, S], C = outside the grid
         self.register_buffer("nbr", nbr, persistent=False)
         self.register_buffer("nbr0", torch.where(nbr == CELLS, 0, nbr), persistent=False)  # safe index

@@ -7,6 +7,7 @@ the CPU thread count from ``threads`` or the environment variable ``HMLIB_THREAD
 from __future__ import annotations
 
 import os
+import warnings
 
 import taichi as ti
 
@@ -30,9 +31,10 @@ def default_threads() -> int:
 def init(arch: str = "cpu", threads: int | None = None) -> str:
     """Start Taichi once (f64, no fast-math) on ``arch`` ("cpu" or "cuda"); later calls are no-ops.
 
-    ``threads``: CPU threads (None: ``HMLIB_THREADS``, default 2). Asking for a different arch or
-    thread count after Taichi has started raises ValueError (Taichi cannot switch in-process
-    without dropping every field and kernel). Returns the arch in use.
+    ``threads``: CPU threads (None: ``HMLIB_THREADS``, default 2). A different arch after Taichi has started raises ValueError, a different thread count warns and
+    keeps the running one (Taichi cannot switch in-process without dropping every field and
+    kernel). A Taichi already started elsewhere with usable settings (f64, no fast-math, same arch
+    and threads) is adopted. Returns the arch in use.
     """
     if arch not in ARCHS:
         raise ValueError(f"unknown arch {arch!r}; choose one of {ARCHS}")
@@ -44,8 +46,12 @@ def init(arch: str = "cpu", threads: int | None = None) -> str:
             raise ValueError(f"Taichi already runs on {_state['arch']!r}; cannot switch to {arch!r} "
                              "in the same process")
         if threads is not None and arch == "cpu" and threads != _state["threads"]:
-            raise ValueError(f"Taichi already runs with {_state['threads']} CPU threads; cannot "
-                             f"switch to {threads} in the same process")
+            warnings.warn(f"Taichi already runs with {_state['threads']} CPU threads; keeping them "
+                          f"(asked for {threads}; Taichi cannot switch in-process)", stacklevel=2)
+        return arch
+    if _started_elsewhere(arch, n_threads):
+        _state["arch"] = arch
+        _state["threads"] = n_threads
         return arch
     kwargs: dict[str, object] = dict(default_fp=ti.f64, default_ip=ti.i32, fast_math=False,
                                      offline_cache=True, log_level=ti.WARN)
@@ -59,6 +65,20 @@ def init(arch: str = "cpu", threads: int | None = None) -> str:
     _state["arch"] = arch
     _state["threads"] = n_threads
     return arch
+
+
+def _started_elsewhere(arch: str, n_threads: int) -> bool:
+    """True if Taichi already runs (started outside this module) with settings the engine can use
+    (same arch, f64, no fast-math, same CPU threads); then it is adopted instead of restarted."""
+    try:
+        if ti.lang.impl.get_runtime().prog is None:
+            return False
+        cfg = ti.lang.impl.current_cfg()
+    except Exception:  # pragma: no cover - Taichi internals moved
+        return False
+    want = ti.cpu if arch == "cpu" else ti.cuda
+    same_threads = arch != "cpu" or cfg.cpu_max_num_threads == n_threads
+    return (cfg.arch == want and cfg.default_fp == ti.f64 and not cfg.fast_math and same_threads)
 
 
 def _reset_state() -> None:

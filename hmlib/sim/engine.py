@@ -18,17 +18,23 @@ per substep    (30 of dt = 1e-4)
 Speed (design.md §3): one kernel launch per env step with the 30 substeps inside; the parallel loop
 runs over environments and each environment's substeps run serially in its thread, so there are no
 atomics and no cross-thread synchronisation; spring forces are gathered per point from a
-per-point list of incident springs; only non-fixed points are integrated; terrain (all-fixed
-objects) is static and looked up through a per-env grid of terrain cells, so only the terrain
-boxels next to a moving boxel are tested. All data live in Taichi ndarrays (kernel arguments), so
-one compiled kernel serves every Engine in the process and memory is freed with the Engine.
+per-point list of incident springs (in Eigen's accumulation order); only non-fixed points are
+integrated and only springs with a non-fixed end are evaluated; terrain (all-fixed objects) is
+static and looked up through a per-env grid of terrain cells, so only the terrain boxels next to a
+moving boxel are tested; moving boxels are grouped by (object, row) and a pair of groups with
+disjoint AABBs is skipped whole. Taichi's CPU backend hands out the parallel range in chunks of
+512 iterations, so the range is padded: chunk q serves a slice of the envs and every thread works
+even when E <= 512. Actions come in and snapshots go out as numpy kernel arguments (no extra
+copies on the CPU).
+
+Storage: the same kernel code is instantiated for Taichi ndarrays (one compiled kernel for every
+Engine of the process, memory freed with the Engine) and for Taichi fields (compile-time shapes:
+~25 % faster, but each Engine compiles its own kernel in a few seconds; ``close()`` frees it).
 
 Engine point order inside the kernel: the env's non-fixed points first (scene order), then its
 fixed points. ``pos``/``vel`` snapshots are written back in scene order.
 """
 
-
-import math
 from typing import Sequence
 
 import numpy as np
@@ -59,9 +65,9 @@ CELL = 0.1
 # column layout of the per-point state array pt [E, NP, 18]
 P_POS, P_VEL, P_PS, P_VS, P_AP, P_AV, P_LAST, P_VT, P_CF = 0, 2, 4, 6, 8, 10, 12, 14, 16
 PT_COLS = 18
-# per-spring state ss [E, NS, 6]: leq, goal, force x/y, phase-1 correction x/y
-S_LEQ, S_GOAL, S_FX, S_FY, S_CX, S_CY = 0, 1, 2, 3, 4, 5
-SS_COLS = 6
+# per-spring row ss [E, NS, 8] (one cache line): leq, k, force x/y, goal, L0, phase-1 correction x/y
+S_LEQ, S_K, S_FX, S_FY, S_GOAL, S_L0, S_CX, S_CY = range(8)
+SS_COLS = 8
 # per-boxel ints bi [E, NB, 20]: corners TL,TR,BR,BL (0-3); side edge a (4-7), b (8-11) for
 # top,right,bottom,left; side is surface (12-15); object (16); row (17); col (18); type (19)
 BI_COLS = 20
@@ -251,7 +257,7 @@ def _spring_pass(pt: ti.template(), si: ti.template(), sf: ti.template(), ss: ti
         ux = pt[e, a, P_PS] - pt[e, b, P_PS]
         uy = pt[e, a, P_PS + 1] - pt[e, b, P_PS + 1]
         d = ti.sqrt(ux * ux + uy * uy)
-        mag = (d - ss[e, s, S_LEQ]) * sf[e, s, 1] / d
+        mag = (d - ss[e, s, S_LEQ]) * ss[e, s, S_K] / d
         ss[e, s, S_FX] = ux * mag
         ss[e, s, S_FY] = uy * mag
 
@@ -380,12 +386,17 @@ def _contacts(pt: ti.template(), bi: ti.template(), bf: ti.template(), lists: ti
                     reps = 2
                 for i in range(grp[e, g1, 0], grp[e, g1, 1]):
                     A = lists[e, i]
+                    ax0 = bf[e, A, 4]
+                    ay0 = bf[e, A, 5]
+                    ax1 = bf[e, A, 6]
+                    ay1 = bf[e, A, 7]
                     j0 = grp[e, g2, 0]
                     if g2 == g1:
                         j0 = i + 1
                     for j in range(j0, grp[e, g2, 1]):
                         B = lists[e, j]
-                        if _overlap(bf, e, A, B) != 0:
+                        if (ax0 <= bf[e, B, 6] and bf[e, B, 4] <= ax1 and ay0 <= bf[e, B, 7]
+                                and bf[e, B, 5] <= ay1):
                             if reps == 2 and robot != 0:
                                 dr = ti.abs(bi[e, A, 17] - bi[e, B, 17])
                                 dc = ti.abs(bi[e, A, 18] - bi[e, B, 18])
@@ -486,7 +497,7 @@ def _step_impl(n_envs: int, per_chunk: int, n_iter: int,
                     if a1 >= 0:
                         g += actions[e, a1]
                         cnt = 2.0
-                    ss[e, s, S_GOAL] = g * (sf[e, s, 0] / cnt)
+                    ss[e, s, S_GOAL] = g * (ss[e, s, S_L0] / cnt)
             unstable = 0
             for _sub in range(SUBSTEPS):
                 if unstable == 0:
@@ -518,7 +529,7 @@ def _step_impl(n_envs: int, per_chunk: int, n_iter: int,
                         ux = pt[e, a, P_POS] - pt[e, b, P_POS]
                         uy = pt[e, a, P_POS + 1] - pt[e, b, P_POS + 1]
                         d = ti.sqrt(ux * ux + uy * uy)
-                        L0 = sf[e, s, 0]
+                        L0 = ss[e, s, S_L0]
                         mag = 0.0
                         hit = False
                         stress = d / L0
@@ -630,6 +641,8 @@ def _reset_impl(n_envs: int, mask: _T, pos0: _T, perm: _T, meta: _T, pt: _T, si:
             for s in range(ns):
                 ss[e, s, S_LEQ] = sf[e, s, 0]
                 ss[e, s, S_GOAL] = sf[e, s, 0]
+                ss[e, s, S_L0] = sf[e, s, 0]
+                ss[e, s, S_K] = sf[e, s, 1]
             for X in range(grid.shape[1]):
                 for Y in range(grid.shape[2]):
                     grid[e, X, Y] = -1
@@ -787,9 +800,12 @@ class Engine:
     # -- static data -------------------------------------------------------------------------------
     def _build_static(self, scenes: Sequence) -> None:
         E = len(scenes)
+        memo: dict[int, dict] = {}     # copies of one Scene object share their tables
         per = []
         for sc in scenes:
-            per.append(self._scene_tables(sc))
+            if id(sc) not in memo:
+                memo[id(sc)] = self._scene_tables(sc)
+            per.append(memo[id(sc)])
         NP = max(p["n_pts"] for p in per)
         ND = max(max(1, p["nd"]) for p in per)
         NS = max(max(1, p["ns"]) for p in per)
@@ -961,27 +977,40 @@ class Engine:
             return
         if ids.min() < 0 or ids.max() >= E:
             raise ValueError(f"env ids must lie in [0, {E}), got {ids.min()}..{ids.max()}")
+        old_pos0 = self._pos0[ids].copy()
         if pos0 is not None:
             if len(pos0) != ids.size:
                 raise ValueError(f"pos0 has {len(pos0)} entries for {ids.size} env ids")
+            new = []
             for e, p in zip(ids, pos0):
                 n = int(self.n_points[e])
                 p = np.asarray(p, dtype=np.float64)
-                if p.shape[0] < n or p.shape[-1] != 2 or not np.all(np.isfinite(p[:n])):
+                if (p.ndim != 2 or p.shape[0] < n or p.shape[1] != 2
+                        or not np.all(np.isfinite(p[:n]))):
                     raise ValueError(f"pos0 for env {e} must be a finite [{n}, 2] array, got {p.shape}")
-                self._pos0[e, :n] = p[:n]
-        mask = np.zeros(E, dtype=np.int32)
-        mask[ids] = 1
-        kernel = _reset_field if self.storage == "field" else _reset_nd
-        kernel(E, mask, self._pos0, self._perm, self._meta, self._pt, self._si, self._sf,
-                      self._ss, self._bi, self._bf, self._lists, self._grid, self._err)
+                new.append(p[:n])
+            for e, p in zip(ids, new):
+                self._pos0[e, : p.shape[0]] = p
+        self._reset_kernel(ids)
+        error = None
         if self._err[ids].any():
             bad = ids[self._err[ids] != 0]
-            raise ValueError(f"terrain of env(s) {bad.tolist()} is off the engine's terrain grid "
-                             "or not on the voxel lattice")
+            error = (f"terrain of env(s) {bad.tolist()} is off the engine's terrain grid or not "
+                     "on the voxel lattice; those envs were reset to their previous snapshot 0")
+            self._pos0[ids] = old_pos0
+            self._reset_kernel(ids)
         self.pos[ids] = self._pos0[ids]
         self.vel[ids] = 0.0
         self._unstable[ids] = 0
+        if error is not None:
+            raise ValueError(error)
+
+    def _reset_kernel(self, ids: np.ndarray) -> None:
+        mask = np.zeros(self.num_envs, dtype=np.int32)
+        mask[ids] = 1
+        kernel = _reset_field if self.storage == "field" else _reset_nd
+        kernel(self.num_envs, mask, self._pos0, self._perm, self._meta, self._pt, self._si,
+               self._sf, self._ss, self._bi, self._bf, self._lists, self._grid, self._err)
 
     def step(self, actions: np.ndarray) -> np.ndarray:
         """Advance every env one env step (30 substeps). ``actions``: [E, A_max] float64 Evogym
