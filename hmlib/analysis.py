@@ -881,8 +881,12 @@ def plot_bodies(bodies: Sequence[np.ndarray], ncols: int = 5, titles: Sequence[s
     return fig
 
 
-def robot_sets(tasks: Sequence[str]) -> dict[str, Any]:
-    """``{task: RobotSet}`` from :func:`hmlib.robots.load_robot_set`; ValueError when they cannot be loaded."""
+def robot_sets(tasks: Sequence[str], missing_ok: bool = False) -> dict[str, Any]:
+    """``{task: RobotSet}`` from :func:`hmlib.robots.load_robot_set`.
+
+    ValueError when a set cannot be loaded; with ``missing_ok`` such a task is left out and a note
+    printed instead (ValueError still when hmlib.robots itself is missing).
+    """
     try:
         from hmlib.robots import load_robot_set  # type: ignore[import-not-found]
     except ImportError as exc:
@@ -892,8 +896,21 @@ def robot_sets(tasks: Sequence[str]) -> dict[str, Any]:
     for t in tasks:
         try:
             out[t] = load_robot_set(t)
-        except (FileNotFoundError, OSError) as exc:
-            raise ValueError(f"no robot set for {t} ({exc}); generate it with `python -m hmlib robots`") from exc
+        except (ValueError, OSError) as exc:
+            if not missing_ok:
+                raise ValueError(f"no robot set for {t}: {exc}") from exc
+            print(f"note: no robot set for {t}: {exc}")
+    return out
+
+
+def body_titles(robot_set: Any) -> list[str]:
+    """"train i" / "unseen i" per body of a RobotSet, with its screening score when it has one."""
+    out = []
+    for split in ("train", "unseen"):
+        scores = getattr(robot_set, f"{split}_scores", None)
+        for i, _ in enumerate(getattr(robot_set, split)):
+            score = f" ({scores[i]:.2f})" if scores is not None and i < len(scores) else ""
+            out.append(f"{split} {i}{score}")
     return out
 
 

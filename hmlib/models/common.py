@@ -5,7 +5,6 @@ import math
 from typing import Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 
@@ -84,7 +83,3 @@ class Decoder(nn.Module):
         if g is not None:
             h = torch.cat([h, g.unsqueeze(1).expand(-1, h.shape[1], -1)], -1)
         return self.net(h).squeeze(-1)
-
-
-def gelu(x: torch.Tensor) -> torch.Tensor:
-    return F.gelu(x)

@@ -503,17 +503,21 @@ def _step_impl(n_envs: int, per_chunk: int, n_iter: int,
                 if unstable == 0:
                     # 1 contacts (and the instability verdict from the same AABBs)
                     bad = _contacts(pt, bi, bf, lists, grid, oi, grp, gf, pairs, e, nd, ng, nobj, gx0, gy0)
-                    # 2 rest lengths
+                    # 2 rest lengths, fused with the spring forces of RK4 stage 1: both measure
+                    # the same spring vector at pos (= the stage-1 state Ps, set at the end of the
+                    # last substep), so d is the very same number
                     for s in range(ns):
                         a = si[e, s, 0]
                         b = si[e, s, 1]
                         ux = pt[e, a, P_POS] - pt[e, b, P_POS]
                         uy = pt[e, a, P_POS + 1] - pt[e, b, P_POS + 1]
                         d = ti.sqrt(ux * ux + uy * uy)
-                        ss[e, s, S_LEQ] = d + (ss[e, s, S_GOAL] - d) * CONVERGENCE
-                    # 3 RK4
-                    # (stage state Ps = pos, Vs = vel was set at the end of the last substep)
-                    _spring_pass(pt, si, sf, ss, e, ns)
+                        leq = d + (ss[e, s, S_GOAL] - d) * CONVERGENCE
+                        ss[e, s, S_LEQ] = leq
+                        mag = (d - leq) * ss[e, s, S_K] / d
+                        ss[e, s, S_FX] = ux * mag
+                        ss[e, s, S_FY] = uy * mag
+                    # 3 RK4 (stage 1 spring forces above)
                     _point_pass(pt, ss, inc, e, nd, 0)
                     _spring_pass(pt, si, sf, ss, e, ns)
                     _point_pass(pt, ss, inc, e, nd, 1)

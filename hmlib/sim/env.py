@@ -294,7 +294,10 @@ class VecEnv:
         return obs, reward, terminated, truncated, info
 
     def close(self) -> None:
-        """Release nothing (kept for gym-like symmetry)."""
+        """Free the engine's Taichi memory (field storage); the VecEnv is unusable afterwards."""
+        close = getattr(self._core.engine, "close", None)
+        if close is not None:
+            close()
 
 
 class EvogymEnv(gymnasium.Env):
