@@ -1051,8 +1051,8 @@ def experiment_command(kind: str, params: Params, *, extra: Sequence[str] = ()) 
     (None when the sweep has nothing to run for them, e.g. attention outside Pusher/HM).
 
     The sweep is resumable: it skips complete stages and continues incomplete ones, printing progress.
-    Checkpoints go to the sweep's default (``checkpoints/`` in the project root) unless
-    ``params.extra["checkpoint_dir"]`` names another folder.
+    Checkpoints go to ``params.extra["checkpoint_dir"]`` (the notebooks' ``checkpoint_dir``
+    parameter, relative to the project root) or else the sweep's default ``checkpoints/``.
     """
     import sys
     if kind not in STAGES:

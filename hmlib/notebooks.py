@@ -47,6 +47,8 @@ def select(names: Sequence[str] | None, notebook_dir: str | Path = NOTEBOOK_DIR)
 
 
 COMMON_PARAMETERS = frozenset({"profile", "tasks", "methods", "seeds", "results_dir", "figures_dir", "run"})
+#: passed by the command line to the notebooks that take them, silently left out for the others
+OPTIONAL_PARAMETERS = frozenset({"checkpoint_dir"})
 
 
 def notebook_parameters(notebook: str | Path) -> dict[str, Any]:
@@ -91,8 +93,9 @@ def execute(notebook: str | Path, parameters: dict[str, Any], output_dir: str | 
     notebook = Path(notebook)
     known = notebook_parameters(notebook)
     unknown = sorted(set(parameters) - set(known) - COMMON_PARAMETERS)
-    if unknown:
-        print(f"    {notebook.stem}: ignoring parameter(s) it does not take: {', '.join(unknown)}", flush=True)
+    shown = [k for k in unknown if k not in OPTIONAL_PARAMETERS]
+    if shown:
+        print(f"    {notebook.stem}: ignoring parameter(s) it does not take: {', '.join(shown)}", flush=True)
     parameters = {k: v for k, v in parameters.items() if k not in unknown}
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
@@ -136,6 +139,8 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, metavar="S", help="seeds (default: every seed in results)")
     parser.add_argument("--results-dir", default="results", help="results folder (default results/)")
     parser.add_argument("--figures-dir", default="figures", help="where figures go (default figures/)")
+    parser.add_argument("--checkpoint-dir", default="checkpoints",
+                        help="checkpoints of the runs --run starts or resumes (default checkpoints/)")
     parser.add_argument("--output-dir", default=str(EXECUTED_DIR.relative_to(PROJECT_ROOT)),
                         help="where executed notebooks and their HTML go (default notebooks/executed/)")
     parser.add_argument("--notebook-dir", default=str(NOTEBOOK_DIR.relative_to(PROJECT_ROOT)), help=argparse.SUPPRESS)
@@ -167,7 +172,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: no notebooks in {args.notebook_dir}", file=sys.stderr)
         return 2
     params: dict[str, Any] = dict(profile=args.profile, run=bool(args.run),
-                                  results_dir=str(_abs(args.results_dir)), figures_dir=str(_abs(args.figures_dir)))
+                                  results_dir=str(_abs(args.results_dir)), figures_dir=str(_abs(args.figures_dir)),
+                                  checkpoint_dir=str(_abs(args.checkpoint_dir)))
     for key in ("tasks", "methods", "seeds"):
         if getattr(args, key) is not None:
             params[key] = list(getattr(args, key))

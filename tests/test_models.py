@@ -379,3 +379,17 @@ def test_training_step_is_deterministic(method):
         assert torch.equal(results[0], results[1])
     finally:
         torch.set_num_threads(1)
+
+
+@pytest.mark.parametrize("method", HM)
+@pytest.mark.parametrize("per_head", [False, True])
+def test_source_side_and_target_side_aggregation_agree(method, per_head):
+    ac = _model(method, per_head_messages=per_head, convention="empty-target" if per_head else "empty-source")
+    layer = ac.actor.layers[0]
+    graph = ac.graphs(_bodies())
+    x = torch.randn(4, 25, 128, dtype=torch.float64)
+    outs = []
+    for side in (False, True):
+        layer.target_side = side
+        outs.append(layer(x, graph)[0])
+    assert torch.allclose(outs[0], outs[1], atol=1e-10)

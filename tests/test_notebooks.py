@@ -33,6 +33,8 @@ def test_every_notebook_has_a_parameters_cell():
         params = N.notebook_parameters(path)
         assert N.COMMON_PARAMETERS <= set(params), path.name
         assert params["run"] == "False" and params["results_dir"] == '"results"'
+        if path.stem != "00_tasks_and_robots":  # the notebooks that can run experiments
+            assert params["checkpoint_dir"] == '"checkpoints"'
         # the cell after the parameters validates them through hmlib
         after = nb.cells[nb.cells.index(tagged[0]) + 1].source
         assert "A.check_params(" in after, path.name

@@ -98,7 +98,6 @@ def test_selection_keeps_best_diverse_and_splits_by_seed():
         R.select(bodies[:20], scores[:20], R.ScreenConfig(candidates=25), seed=0)
 
 
-@pytest.mark.slow
 def test_generate_end_to_end_small(tmp_path):
     cfg = R.ScreenConfig(candidates=30, gaits=2, rounds=2, horizon=10)
     rs = R.generate("Walker-v0", seed=1, cfg=cfg)

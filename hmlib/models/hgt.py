@@ -19,7 +19,10 @@ slots. Messages are formed on the source side: edge(t, s) depends only on the so
 each source computes m[s, ctx] = E[edge(ctx, type(s))] v_s for its n_ctx contexts (one matmul per
 source type, or one for all when the kind ignores the source type, as D does). The aggregate is
 one batched matmul of the relation-split attention [B*h, C, C*n_ctx] (alpha placed at column
-source * n_ctx + context) with m [B*h, C*n_ctx, d_k].
+source * n_ctx + context) with m [B*h, C*n_ctx, d_k]. When a source has more contexts than a
+target has slots (ND: 16 > 4), the layer aggregates on the target side instead: each target bins
+alpha * v of its slots by edge type and applies its type's stacked [R*d_k, d_k] message matrices
+(one matmul per target type); both paths give the same numbers (tested).
 """
 from __future__ import annotations
 
@@ -81,6 +84,16 @@ class HGTLayer(nn.Module):
         self.register_buffer("slot_dir", torch.arange(layout.neighbourhood) * n_tgt if use_dir
                              else torch.zeros(layout.neighbourhood, dtype=torch.long), persistent=False)
         self.src_types = tuple(src_types)
+        # many contexts per source (ND: 16): aggregate on the target side instead (measured faster)
+        self.target_side = self.n_ctx > layout.neighbourhood
+        self.register_buffer("groups", torch.from_numpy(layout.groups.clip(min=0)), persistent=False)
+
+    @staticmethod
+    def _msg_apply(u: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+        """u: [n, h, K] @ e: [he, K, dk] (he = 1: shared by the heads) -> [n, h, dk]."""
+        if e.shape[0] == 1:
+            return u @ e[0]
+        return (u.transpose(0, 1) @ e).transpose(0, 1)
 
     def _src_messages(self, sigma: int) -> torch.Tensor:
         """Message matrices a source of type sigma uses, side by side over the contexts:
@@ -130,6 +143,22 @@ class HGTLayer(nn.Module):
         scores = sd.gather(3, nbr0) * (1.0 / math.sqrt(dk))                  # [B, h, C, S]
         mask = g.slot_mask().unsqueeze(1)                                    # [B, 1, C, S]
         alpha = torch.softmax(scores.masked_fill(~mask, -1e9), -1) * mask    # [B, h, C, S]
+        if self.target_side:
+            aggs = self._aggregate_target_side(alpha, kvq, g, perm, counts)
+        else:
+            aggs = split_sorted(F.gelu(self._aggregate_source_side(alpha, vh, kvq_sorted, g, inv, counts)),
+                                perm, counts)
+        upd = self.out.sorted_forward(aggs).index_select(0, inv).view(b, c, d)  # 0 for non-targets
+        attn = None
+        if return_attn:  # dense [B, h, C, C]: row = target, column = source
+            attn = alpha.new_zeros(b, h, c, c).scatter_add(3, nbr0, alpha)
+        return x + upd, attn
+
+    def _aggregate_source_side(self, alpha: torch.Tensor, vh: torch.Tensor, kvq_sorted: torch.Tensor,
+                               g: GraphBatch, inv: torch.Tensor, counts: list[int]) -> torch.Tensor:
+        """sum_s alpha_ts E[edge(t, s)] v_s with the messages formed per source: [B*C, d]."""
+        b, h, c, n_slots = alpha.shape
+        d, dk, n_ctx = self.d, self.dk, self.n_ctx
         # messages on the source side: m[b, h, s, ctx] = E[ctx_ids[type(s), ctx]] v_s
         if self.src_shared:
             e = self._src_messages(self.src_types[0])                        # [he, dk, n_ctx*dk]
@@ -151,13 +180,32 @@ class HGTLayer(nn.Module):
         # aggregation: relation-split attention [B, h, C, C * n_ctx] @ messages
         cols = self._columns(g).unsqueeze(1).expand(b, h, c, n_slots)
         a_rel = alpha.new_zeros(b, h, c, c * n_ctx).scatter_add(3, cols, alpha)  # alpha = 0 off the edges
-        agg = (a_rel @ m).transpose(1, 2).reshape(b * c, d)                  # [B*C, d]
-        aggs = split_sorted(F.gelu(agg), perm, counts)
-        upd = self.out.sorted_forward(aggs).index_select(0, inv).view(b, c, d)  # 0 for non-targets
-        attn = None
-        if return_attn:  # dense [B, h, C, C]: row = target, column = source
-            attn = alpha.new_zeros(b, h, c, c).scatter_add(3, nbr0, alpha)
-        return x + upd, attn
+        return (a_rel @ m).transpose(1, 2).reshape(b * c, d)                 # [B*C, d]
+
+    def _aggregate_target_side(self, alpha: torch.Tensor, kvq: torch.Tensor, g: GraphBatch,
+                               perm: torch.Tensor, counts: list[int]) -> tuple[torch.Tensor, ...]:
+        """The same aggregate, GELU applied, per target type in type-sorted order: each target
+        bins alpha * v of its slots by local edge type (RelationLayout) and applies its type's
+        stacked [R * d_k, d_k] message matrices. Cheaper when sources have many contexts (ND)."""
+        b, h, c, n_slots = alpha.shape
+        d, dk, r = self.d, self.dk, self.layout.n_local
+        v_ext = F.pad(kvq[:, :, 1], (0, 0, 0, 0, 0, 1))                      # [B, C + 1, h, dk]
+        v_n = v_ext.index_select(1, self.nbr.view(-1)).view(b, c, n_slots, h, dk)
+        u = alpha.permute(0, 2, 3, 1).contiguous().unsqueeze(-1) * v_n       # [B, C, S, h, dk]
+        us = split_sorted(u.view(b * c, n_slots, h, dk), perm, counts)
+        rels = split_sorted(g.slot_rel.reshape(b * c, n_slots), perm, counts)
+        out = []
+        for tau, (seg, rel) in enumerate(zip(us, rels)):
+            n = seg.shape[0]
+            if self.out.row[tau] < 0 or n == 0:  # never a target: no update
+                out.append(seg.new_zeros(n, d))
+                continue
+            idx = rel.clamp_min(0).view(n, n_slots, 1, 1).expand(n, n_slots, h, dk)
+            bins = seg.new_zeros(n, r, h, dk).scatter_add(1, idx, seg).transpose(1, 2).reshape(n, h, r * dk)
+            e = self.msg.index_select(0, self.groups[tau])                   # [R, he, dk, dk]
+            e = e.permute(1, 0, 2, 3).reshape(e.shape[1], r * dk, dk)
+            out.append(F.gelu(self._msg_apply(bins, e).reshape(n, d)))
+        return tuple(out)
 
 
 class HeteroMorpheus(nn.Module):

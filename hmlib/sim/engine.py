@@ -7,7 +7,8 @@ per env step   actuator goals (springs shared by two actuators take the mean)
 per substep    (30 of dt = 1e-4)
   1 contact forces CF from pos and vel_true (surface boxels, closed AABBs, both directions,
     self pairs doubled), held constant over the RK4 step; the AABBs are kept for step 6
-  2 rest lengths: length_eq = d + 0.006 (goal - d) for every spring
+  2 rest lengths: length_eq = d + 0.006 (goal - d) for every spring (fused with the RK4 stage-1
+    spring forces, which measure the same d)
   3 RK4 on (pos, vel): springs, drag 0.1, gravity 110, CF, ground plane y < 0; fixed points frozen
   4 strain limits: phase 1 (Jacobi, all springs, 25 %, factor 0.8, fixed points skipped), phase 2
     (Gauss-Seidel over rigid boxels in scan order, edges top/right/bottom/left, 3 %, factor 0.5)
