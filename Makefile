@@ -11,7 +11,7 @@ export OMP_NUM_THREADS ?= $(THREADS)
 export HMLIB_THREADS ?= $(THREADS)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup test test-all smoke reproduce figures clean
+.PHONY: help setup test smoke reproduce figures clean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
@@ -22,6 +22,7 @@ $(VENV)/.installed: environment.txt
 	$(VENV)/bin/pip install --quiet --upgrade pip
 	$(VENV)/bin/pip install --quiet -r environment.txt
 	$(PY) -m ipykernel install --sys-prefix --name python3 >/dev/null
+	$(PY) -c "import site, pathlib; pathlib.Path(site.getsitepackages()[0], 'hmlib-project.pth').write_text('$(CURDIR)\n')"
 	touch $@
 
 setup: $(VENV)/.installed ## create .venv from environment.txt (once)

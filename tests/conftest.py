@@ -15,6 +15,10 @@ import pytest
 
 os.environ.setdefault("HMLIB_THREADS", "2")
 
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "slow: long end-to-end test (still run by make test / CI)")
+
 GOLDEN_DIR = Path(__file__).parent / "fixtures" / "golden"
 _INDEX = json.loads((GOLDEN_DIR / "index.json").read_text())
 GOLDEN_CASES: list[str] = [c["case"] for c in _INDEX["cases"]]

@@ -64,6 +64,14 @@ def test_notebooks_execute_and_write_figures(executed):
         assert (tmp / "exec" / f"{name}.html").stat().st_size > 10_000
         for f in files:
             assert (tmp / "fig" / f).stat().st_size > 500, f
+    try:  # the robot sets drawn once they exist (hmlib.robots + hmlib/data/robots)
+        from hmlib.robots import load_robot_set
+        load_robot_set("Walker-v0")
+    except (ImportError, ValueError):
+        pass
+    else:
+        assert (tmp / "fig" / "fig2_robots_Walker-v0.png").stat().st_size > 500
+        assert (tmp / "fig" / "fig2_robots_Pusher-v0.svg").is_file()
     # the injected parameters reached the notebook
     nb = nbformat.read(tmp / "exec" / "01_training_curves.ipynb", as_version=4)
     injected = [c for c in nb.cells if "injected-parameters" in c.metadata.get("tags", [])]
