@@ -393,3 +393,19 @@ def test_source_side_and_target_side_aggregation_agree(method, per_head):
         layer.target_side = side
         outs.append(layer(x, graph)[0])
     assert torch.allclose(outs[0], outs[1], atol=1e-10)
+
+
+def test_baseline_type_embedding_option():
+    nodes, glob = _inputs(2)
+    a, b = np.full((5, 5), 3), np.full((5, 5), 4)
+    for method in ("amorpheus", "metamorph"):
+        torch.manual_seed(0)
+        m = build(method, 2, type_embedding=True)
+        g = m.graphs([a, b])
+        same = torch.stack([nodes[0], nodes[0]])
+        out, _ = m.actor(same, torch.stack([glob[0], glob[0]]), g)
+        assert not torch.allclose(out[0], out[1])          # types seen
+        torch.manual_seed(0)
+        plain = build(method, 2)
+        out, _ = plain.actor(same, torch.stack([glob[0], glob[0]]), plain.graphs([a, b]))
+        assert torch.allclose(out[0], out[1])              # the default baselines are type-blind
