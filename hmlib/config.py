@@ -112,7 +112,8 @@ class Profile:
     model_overrides: dict[str, Any] = field(default_factory=dict)
     """Keyword overrides passed to :func:`hmlib.models.build` (empty: the paper's sizes)."""
     threads: int = 2
-    """Default torch / Taichi threads of one run (env HMLIB_THREADS overrides)."""
+    """Default threads when env HMLIB_THREADS is unset: of one run for train/transfer/attention;
+    in total for sweep, which gives each of its workers max(1, threads // workers)."""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (nested PPO config) for checkpoints and logs."""
@@ -128,12 +129,16 @@ PAPER = Profile(
     finetune_iterations=500, seeds=(0, 1, 2, 3, 4), catcher_eval_episodes=4,
 )
 
-# Sized from `python -m hmlib bench train --profile cpu` (see the README table).
+# Sized from `python -m hmlib bench train --profile cpu --threads 1` (README table): seconds per
+# iteration at 1 thread (shared machine, load 3-5): amorpheus 18.6, hm-n 23.7, hm-d 26.0,
+# metamorph 57.7; one evaluation of the 15 bodies 5-10 s. One run (70 + 35 fine-tuning iterations)
+# = 0.4-1.2 h single-threaded; the grid of 20 runs ~17 h of single-thread time = ~8.5 h with
+# `--workers 2` (1 thread each, better than 1 worker x 2 threads on 2 cores).
 CPU = Profile(
     name="cpu",
     ppo=PPOConfig(n_envs=2, n_steps=128, n_epochs=2, minibatch_size=256, lr=3e-4, clip_coef=0.2),
-    n_train_bodies=15, n_unseen_bodies=10, iterations=30, eval_interval=5,
-    finetune_iterations=15, seeds=(0,), catcher_eval_episodes=2,
+    n_train_bodies=15, n_unseen_bodies=10, iterations=70, eval_interval=10,
+    finetune_iterations=35, seeds=(0,), catcher_eval_episodes=2,
 )
 
 SMOKE = Profile(
