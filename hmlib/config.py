@@ -129,11 +129,12 @@ PAPER = Profile(
     finetune_iterations=500, seeds=(0, 1, 2, 3, 4), catcher_eval_episodes=4,
 )
 
-# Sized from `python -m hmlib bench train --profile cpu --threads 1` (README table): seconds per
-# iteration at 1 thread (shared machine, load 3-5): amorpheus 18.6, hm-n 23.7, hm-d 26.0,
-# metamorph 57.7; one evaluation of the 15 bodies 5-10 s. One run (70 + 35 fine-tuning iterations)
-# = 0.4-1.2 h single-threaded; the grid of 20 runs ~17 h of single-thread time = ~8.5 h with
-# `--workers 2` (1 thread each, better than 1 worker x 2 threads on 2 cores).
+# Sized from `python -m hmlib bench train --profile cpu --threads 1` (Walker-v0, robot set; README
+# table). Seconds per iteration, 1 thread, near-idle 2-core machine (load < 1): hm-d 15.5,
+# metamorph 47.8 (one evaluation of the 15 bodies: 4.2 / 7.6 s); under load 3-5: amorpheus 18.6,
+# hm-n 23.7, hm-d 26.0, metamorph 57.7. One run (70 training + 35 fine-tuning iterations) =
+# 0.3-1.3 h single-threaded; the grid of 20 runs ~12 h of single-thread time, ~6-7 h with
+# `sweep --workers 2` (1 thread each: better than 1 worker x 2 threads on 2 cores).
 CPU = Profile(
     name="cpu",
     ppo=PPOConfig(n_envs=2, n_steps=128, n_epochs=2, minibatch_size=256, lr=3e-4, clip_coef=0.2),

@@ -213,7 +213,7 @@ def _make_evaluator(task: str, bodies: Sequence[np.ndarray], profile: Profile, t
     k = _eval_episodes(task, profile)
     env = make_vecenv(task, bodies, copies=k, seed=EVAL_SEED, threads=threads, arch=arch)
     options = None
-    if task == "Catcher-v0" and "options" in inspect.signature(env.reset).parameters:
+    if task == "Catcher-v0" and "catcher_offsets" in inspect.signature(env.reset).parameters:
         # episode index j of every body gets the same offsets, drawn like Evogym from Random(EVAL_SEED + j)
         from hmlib.sim.env import draw_catcher_offsets
 
@@ -414,8 +414,19 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
     model = build_model(method, env.global_dim, prof.model_overrides).to(device)
     trainer = PPOTrainer(env, model, bodies, prof.ppo, seed=seed, total_iterations=prof.iterations, device=device)
     evaluator = _make_evaluator(task, bodies, prof, n_threads, arch)
-    _ppo_loop(stage, trainer, evaluator, ident, prof, seed, device, state, progress)
+    try:
+        _ppo_loop(stage, trainer, evaluator, ident, prof, seed, device, state, progress)
+    finally:
+        _close(env, evaluator.env)
     return stage.csv_path
+
+
+def _close(*envs: Any) -> None:
+    """Free the simulators' Taichi memory (VecEnv.close) where they support it."""
+    for e in envs:
+        close = getattr(e, "close", None)
+        if callable(close):
+            close()
 
 
 def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", results_dir: str | Path = "results",
@@ -464,7 +475,10 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     trainer = PPOTrainer(env, model, bodies, prof.ppo, seed=ft_seed, obs_norm=obs_norm, freeze_obs=True,
                          total_iterations=prof.finetune_iterations, device=device)
     evaluator = _make_evaluator(task, bodies, prof, n_threads, arch)
-    _ppo_loop(stage, trainer, evaluator, ident, prof, seed, device, state, progress)
+    try:
+        _ppo_loop(stage, trainer, evaluator, ident, prof, seed, device, state, progress)
+    finally:
+        _close(env, evaluator.env)
     return stage.csv_path
 
 
@@ -491,9 +505,9 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
 
     CSV rows (:data:`ATTENTION_COLUMNS`) per step; NPZ alongside with ``attention`` [T, 25, 25]
     (heads averaged), ``stable_rank`` [T], ``reward`` [T], ``body`` [5, 5], ``robot_pos`` [T, 2, n]
-    (robot point positions when the VecEnv exposes them, else the cell corners from the node
-    observation plus nothing: [T, 2, 4 * n_cells] relative to the COM), ``peak_step``, ``valley_step``
-    (argmax / argmin of the stable rank), ``layer``, ``net``."""
+    (robot point positions at the state each step's attention was computed on), ``package_pos``
+    [T, 2, m] (tasks with a package), ``peak_step``, ``valley_step`` (argmax / argmin of the stable
+    rank), ``layer``, ``net``, ``split``, ``body_index``, ``profile``."""
     import torch
 
     prof = _with_iterations(validate(task, method, seed, profile), iterations)
@@ -531,7 +545,8 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
     if prof.eval_max_steps is not None and max_steps is None:
         steps = min(steps, prof.eval_max_steps)
     obs = env.reset(seed=EVAL_SEED)
-    mats, ranks, rewards, positions = [], [], [], []
+    mats, ranks, rewards, positions, package = [], [], [], [], []
+    has_package = task in ("Pusher-v0", "Carrier-v0", "Catcher-v0")
     n_layers = None
     with torch.no_grad():
         for _t in range(steps):
@@ -543,6 +558,8 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
             mats.append(a.numpy())
             ranks.append(stable_rank(a))
             positions.append(_robot_positions(env, obs))
+            if has_package:
+                package.append(np.asarray(env.object_positions("package", 0), dtype=np.float64))
             action = deterministic_action(model, n, g, graph)
             obs, reward, terminated, truncated, _ = env.step(action.numpy().astype(np.float64))
             rewards.append(float(np.asarray(reward)[0]))
@@ -555,11 +572,13 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
     csv_path = result_path(results_dir, "attention", task, method, seed)
     _rewrite_rows(csv_path, rows, ATTENTION_COLUMNS)
     sr = np.asarray(ranks)
+    extra = {"package_pos": np.stack(package)} if package else {}
     buf = io.BytesIO()
     np.savez_compressed(buf, attention=np.stack(mats).astype(np.float32), stable_rank=sr,
                         reward=np.asarray(rewards), body=np.asarray(the_body, dtype=np.int64),
                         robot_pos=np.stack(positions), peak_step=int(sr.argmax()), valley_step=int(sr.argmin()),
-                        layer=layer_idx, net=net, split=split, body_index=body, profile=prof.name)
+                        layer=layer_idx, net=net, split=split, body_index=body, profile=prof.name, **extra)
+    _close(env)
     _atomic_write_bytes(result_path(results_dir, "attention", task, method, seed, "npz"), buf.getvalue())
     print(f"attention {task} {method} seed{seed}: {len(ranks)} steps, layer {layer_idx} ({net}); stable rank "
           f"peak {sr.max():.3f} at step {int(sr.argmax())}, valley {sr.min():.3f} at step {int(sr.argmin())}")

@@ -485,8 +485,9 @@ class Evaluator:
     """Deterministic evaluation of a policy on a fixed set of bodies.
 
     One VecEnv with ``episodes`` copies per body; every env plays exactly one episode from a reset
-    with ``seed`` and ``reset_options`` (the same every call, so evaluations are repeatable; Catcher:
-    ``{"catcher_offsets": [E, 2]}`` fixes the package offsets per episode index), mean actions, frozen observation statistics; the return is the
+    with ``seed`` and the extra ``env.reset`` keywords ``reset_options`` (the same every call, so
+    evaluations are repeatable; Catcher: ``{"catcher_offsets": [E, 2]}`` fixes the package offsets
+    per episode index), mean actions, frozen observation statistics; the return is the
     sum of all (raw) rewards of the episode, capped at ``max_steps`` steps if given.
     """
 
@@ -509,10 +510,7 @@ class Evaluator:
         device = torch.device(device)
         model.eval()
         graph = _to_device(model.graphs(self.bodies), device)[torch.as_tensor(self.body_index, device=device)]
-        if self.reset_options:
-            obs = self.env.reset(seed=self.seed, options=self.reset_options)
-        else:
-            obs = self.env.reset(seed=self.seed)
+        obs = self.env.reset(seed=self.seed, **(self.reset_options or {}))
         E = self.env.num_envs
         ret = np.zeros(E)
         active = np.ones(E, dtype=bool)

@@ -74,6 +74,20 @@ def test_stable_rank():
     assert ex.stable_rank(a) == pytest.approx((4 + 1) / 4)
 
 
+def test_catcher_evaluation_offsets_fixed_per_episode_index():
+    import dataclasses
+
+    prof = dataclasses.replace(SMOKE, catcher_eval_episodes=3)
+    bodies = ex.robot_bodies("Catcher-v0", "train", 2)
+    ev = ex._make_evaluator("Catcher-v0", bodies, prof, 1, "cpu")
+    off = ev.reset_options["catcher_offsets"]                 # [2 bodies * 3 episodes, 2]
+    assert off.shape == (6, 2)
+    assert np.array_equal(off[:3], off[3:])                   # same offsets for every body
+    assert len({tuple(o) for o in off[:3]}) > 1               # different per episode index
+    ev.env.reset(seed=ev.seed, **ev.reset_options)
+    assert np.array_equal(ev.env.catcher_offsets, off)
+
+
 # ----------------------------------------------------------------------------- smoke end to end
 
 
@@ -141,6 +155,7 @@ def test_smoke_attention_outputs(smoke_run):
     assert npz["attention"].shape == (T, 25, 25)
     assert npz["body"].shape == (5, 5)
     assert npz["robot_pos"].shape[:2] == (T, 2)
+    assert npz["package_pos"].shape[:2] == (T, 2)  # Pusher has a package
     sr = np.array([float(r["stable_rank"]) for r in rows])
     assert np.allclose(sr, npz["stable_rank"])
     assert int(npz["peak_step"]) == int(sr.argmax()) and int(npz["valley_step"]) == int(sr.argmin())
@@ -222,12 +237,11 @@ def test_sweep_runs_skips_and_resumes(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(os.environ.get("HMLIB_LEARNING_TEST") != "1",
-                    reason="long (minutes); set HMLIB_LEARNING_TEST=1 (not yet calibrated to pass in CI time)")
 def test_short_walker_run_learns():
-    """A short PPO run on a few Walker-v0 bodies lifts the mean deterministic evaluation return
-    clearly above the untrained policy's (the untrained mean action barely moves: return ~0; an
-    open-loop sinusoid gait reaches ~0.4-0.7 in 200 steps on such bodies)."""
+    """A short PPO run (HM-D, 20 iterations, 41k env steps, ~4-6 min on 1 thread) on the first two
+    Walker-v0 training bodies lifts the mean deterministic 200-step evaluation return clearly above
+    the untrained policy's (measured: 0.042 -> 0.210; body 0 0.08 -> 0.41, about what an open-loop
+    sinusoid gait reaches in 200 steps)."""
     import torch
 
     from hmlib.config import PPOConfig
@@ -235,7 +249,7 @@ def test_short_walker_run_learns():
     from hmlib.ppo import Evaluator, PPOTrainer, set_threads
     from hmlib.sim import VecEnv
 
-    iterations = int(os.environ.get("HMLIB_LEARNING_ITERATIONS", "40"))
+    iterations = 20
     set_threads(1)
     torch.manual_seed(0)
     bodies = ex.robot_bodies("Walker-v0", "train", 2)
