@@ -46,6 +46,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 import hmlib
+from hmlib.analysis import stable_rank  # noqa: F401  (re-exported: sr(A) = ||A||_F^2 / ||A||_2^2)
 from hmlib.config import PROFILES, Profile, get_profile, threads_from_env
 
 RESULT_COLUMNS: tuple[str, ...] = ("task", "method", "seed", "profile", "phase", "iteration", "env_steps",
@@ -485,17 +486,6 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
 # ----------------------------------------------------------------------------- attention
 
 
-def stable_rank(a: Any) -> float:
-    """sr(A) = ||A||_F^2 / ||A||_2^2 = sum(sigma_i^2) / sigma_max^2 of a 2-D matrix (0 if A = 0)."""
-    import torch
-
-    a = torch.as_tensor(a, dtype=torch.float64)
-    s = torch.linalg.svdvals(a)
-    if float(s[0]) == 0.0:
-        return 0.0
-    return float((s ** 2).sum() / s[0] ** 2)
-
-
 def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, profile: str = "cpu",
               results_dir: str | Path = "results", checkpoint_dir: str | Path = "checkpoints", body: int = 0,
               split: str = "train", layer: int = -1, net: str = "actor", source: str = "best",
@@ -556,7 +546,7 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
             a = maps[layer][0].double()                    # [heads, 25, 25]
             a = a.mean(dim=0) if a.dim() == 3 else a       # [25, 25]
             mats.append(a.numpy())
-            ranks.append(stable_rank(a))
+            ranks.append(float(stable_rank(a.numpy())))
             positions.append(_robot_positions(env, obs))
             if has_package:
                 package.append(np.asarray(env.object_positions("package", 0), dtype=np.float64))
