@@ -40,6 +40,6 @@ reproduce: setup ## run the experiments at PROFILE, then every notebook (resumab
 figures: setup ## regenerate every figure from results/ only (no training); NB=01 for one notebook
 	$(PY) -m hmlib notebooks --profile $(PROFILE) $(NB_ONLY)
 
-clean: ## remove executed notebooks, caches and checkpoints (keeps results/)
-	rm -rf notebooks/executed .pytest_cache checkpoints
-	find . -name __pycache__ -type d -prune -exec rm -rf {} +
+clean: ## remove caches (keeps results/, figures/, executed notebooks and checkpoints/)
+	rm -rf .pytest_cache
+	find . -path ./.venv -prune -o -name __pycache__ -type d -prune -exec rm -rf {} +
