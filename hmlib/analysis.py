@@ -616,7 +616,7 @@ def _paper_x(paper_iter: np.ndarray, paper_max: float, ours_max: float, mode: st
 
 def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequence[str], methods: Sequence[str],
                 *, ylabel: str = "mean eval return", xlabel: str = "PPO iteration", title: str = "",
-                paper_x: str = "scaled", mark_zero: bool = False):
+                paper_x: str = "iteration", mark_zero: bool = False):
     """One panel per task: our mean over seeds (line) ± std (band), the paper's mean faintly (dashed).
 
     ``summary``: :func:`seed_summary` rows. ``paper_x``: "scaled" stretches the paper's iterations

@@ -240,11 +240,12 @@ def test_figures_written_as_png_and_svg(tmp_path, params):
 
 def test_paper_curves_rescaled_to_our_run(params):
     summary = A.aggregate(A.load_results(params, "train"))
-    fig = A.plot_curves(summary, A.load_paper_curves("train"), ["Walker-v0"], ["hm-d"])
+    fig = A.plot_curves(summary, A.load_paper_curves("train"), ["Walker-v0"], ["hm-d"], paper_x="scaled")
     xs = [line.get_xdata() for line in fig.axes[0].get_lines()]
     assert max(xs[1]) == pytest.approx(4.0)  # paper 0..1000 stretched over our 0..4
-    fig = A.plot_curves(summary, A.load_paper_curves("train"), ["Walker-v0"], ["hm-d"], paper_x="iteration")
-    assert max(fig.axes[0].get_lines()[1].get_xdata()) == 1000
+    for kwargs in ({"paper_x": "iteration"}, {}):  # the default draws the paper on its own iterations
+        fig = A.plot_curves(summary, A.load_paper_curves("train"), ["Walker-v0"], ["hm-d"], **kwargs)
+        assert max(fig.axes[0].get_lines()[1].get_xdata()) == 1000
 
 
 def test_attention_figures(tmp_path):
