@@ -204,7 +204,9 @@ def result_path(results_dir: str | Path, kind: str, task: str, method: str, seed
     """``<results_dir>/<kind>/<task>/<method>/seed<seed>.<ext>``."""
     if kind not in (*KINDS, "attention"):
         raise ValueError(f"unknown results kind {kind!r}; known: train, transfer, attention")
-    return Path(results_dir) / kind / task / method / f"seed{int(seed)}.{ext}"
+    from hmlib.experiments import result_path as layout  # the writer owns the layout (lazy: it imports us)
+
+    return layout(results_dir, kind, task, method, int(seed), ext)
 
 
 def found_seeds(results_dir: str | Path, kind: str, task: str, method: str) -> list[int]:
