@@ -46,13 +46,9 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 import hmlib
-from hmlib.analysis import stable_rank  # noqa: F401  (re-exported: sr(A) = ||A||_F^2 / ||A||_2^2)
 from hmlib.config import PROFILES, Profile, get_profile, threads_from_env
-
-RESULT_COLUMNS: tuple[str, ...] = ("task", "method", "seed", "profile", "phase", "iteration", "env_steps",
-                                   "body", "split", "eval_return", "wall_s", "version")
-ATTENTION_COLUMNS: tuple[str, ...] = ("task", "method", "seed", "profile", "body", "step", "layer",
-                                      "stable_rank", "reward", "version")
+from hmlib.results import ATTENTION_COLUMNS, RESULT_COLUMNS, policy_path, result_path  # noqa: F401 (the layout)
+from hmlib.results import stable_rank  # noqa: F401  (re-exported: sr(A) = ||A||_F^2 / ||A||_2^2)
 EXTRA_METHODS: tuple[str, ...] = ("hm-nd",)
 KNOWN_METHODS: tuple[str, ...] = tuple(hmlib.METHODS) + EXTRA_METHODS
 HM_METHODS: tuple[str, ...] = ("hm-d", "hm-n", "hm-nd")
@@ -72,11 +68,6 @@ def validate(task: str, method: str, seed: int, profile: str) -> Profile:
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     return get_profile(profile)
-
-
-def result_path(results_dir: str | Path, kind: str, task: str, method: str, seed: int, ext: str = "csv") -> Path:
-    """``<results>/<kind>/<task>/<method>/seed<S>.<ext>`` (kind: train, transfer, attention)."""
-    return Path(results_dir) / kind / task / method / f"seed{seed}.{ext}"
 
 
 def checkpoint_path(checkpoint_dir: str | Path, profile: str, task: str, method: str, seed: int) -> Path:

@@ -1,4 +1,4 @@
-"""hmlib.analysis (results -> tables/figures) and hmlib.sim.render, against the fixture results."""
+"""hmlib.results (results -> tables), hmlib.figures (plots) and hmlib.sim.render, against the fixture results."""
 from __future__ import annotations
 
 import shutil
@@ -13,7 +13,7 @@ import pandas as pd
 import pytest
 
 from hmlib import METHODS, TASKS
-from hmlib import analysis as A
+from hmlib import figures as F, results as R
 
 FIX = Path(__file__).parent / "fixtures" / "results"
 GOLDEN = Path(__file__).parent / "fixtures" / "golden"
@@ -22,12 +22,12 @@ FIX_TASKS = ("Walker-v0", "Pusher-v0")
 
 @pytest.fixture()
 def params(tmp_path):
-    return A.check_params("smoke", list(FIX_TASKS), None, None, FIX, tmp_path / "fig")
+    return R.check_params("smoke", list(FIX_TASKS), None, None, FIX, tmp_path / "fig")
 
 
 def _rows(task="Walker-v0", method="hm-d", seed=0, iters=(0, 1), bodies=2, ret=lambda it, b: it + b,
           profile="smoke", kind="train"):
-    phase, split = A.KINDS[kind]
+    phase, split = R.KINDS[kind]
     return pd.DataFrame([dict(task=task, method=method, seed=seed, profile=profile, phase=phase, iteration=it,
                               env_steps=10 * it, body=b, split=split, eval_return=float(ret(it, b)), wall_s=0.0,
                               version="test") for it in iters for b in range(bodies)])
@@ -35,7 +35,7 @@ def _rows(task="Walker-v0", method="hm-d", seed=0, iters=(0, 1), bodies=2, ret=l
 
 def _write(root: Path, df: pd.DataFrame, kind="train"):
     t, m, s = df["task"].iloc[0], df["method"].iloc[0], int(df["seed"].iloc[0])
-    p = A.result_path(root, kind, t, m, s)
+    p = R.result_path(root, kind, t, m, s)
     p.parent.mkdir(parents=True, exist_ok=True)
     df.to_csv(p, index=False)
     return p
@@ -44,14 +44,14 @@ def _write(root: Path, df: pd.DataFrame, kind="train"):
 # ----------------------------------------------------------------------------- parameters
 
 def test_check_params_defaults_and_normalisation(tmp_path):
-    p = A.check_params("smoke", "all", "all", "all", FIX, tmp_path / "f")
+    p = R.check_params("smoke", "all", "all", "all", FIX, tmp_path / "f")
     assert p.tasks == TASKS and p.methods == METHODS and p.seeds is None
     assert (tmp_path / "f").is_dir() and p.results_dir == FIX
-    p = A.check_params("cpu", "Walker-v0,Pusher-v0", ["hm-d", "hm-nd"], [1, 0, 1], FIX, tmp_path)
+    p = R.check_params("cpu", "Walker-v0,Pusher-v0", ["hm-d", "hm-nd"], [1, 0, 1], FIX, tmp_path)
     assert p.tasks == ("Walker-v0", "Pusher-v0") and p.methods == ("hm-d", "hm-nd") and p.seeds == (1, 0)
-    assert A.check_params("paper", seeds=3, results_dir=FIX, figures_dir=tmp_path).seeds == (3,)
+    assert R.check_params("paper", seeds=3, results_dir=FIX, figures_dir=tmp_path).seeds == (3,)
     # what `papermill -p tasks '[...]'` passes: a string holding a list
-    p = A.check_params("smoke", '["Walker-v0", "Pusher-v0"]', "hm-d", "[0, 2]", FIX, tmp_path)
+    p = R.check_params("smoke", '["Walker-v0", "Pusher-v0"]', "hm-d", "[0, 2]", FIX, tmp_path)
     assert p.tasks == ("Walker-v0", "Pusher-v0") and p.methods == ("hm-d",) and p.seeds == (0, 2)
 
 
@@ -69,50 +69,50 @@ def test_check_params_rejects_bad_values(tmp_path, kwargs, message):
     args = dict(profile="smoke", results_dir=FIX, figures_dir=tmp_path)
     args.update(kwargs)
     with pytest.raises(ValueError) as exc:
-        A.check_params(**args)
+        R.check_params(**args)
     assert message in str(exc.value)
 
 
 def test_check_params_run_creates_results_dir(tmp_path):
-    p = A.check_params("smoke", results_dir=tmp_path / "new", figures_dir=tmp_path / "f", run=True)
+    p = R.check_params("smoke", results_dir=tmp_path / "new", figures_dir=tmp_path / "f", run=True)
     assert p.run and (tmp_path / "new").is_dir()
 
 
 def test_relative_paths_are_project_relative():
-    assert A.resolve_path("results") == A.PROJECT_ROOT / "results"
-    assert A.resolve_path("/abs/x") == Path("/abs/x")
+    assert R.resolve_path("results") == R.PROJECT_ROOT / "results"
+    assert R.resolve_path("/abs/x") == Path("/abs/x")
 
 
 # ----------------------------------------------------------------------------- loading
 
 def test_read_fixture_results(params):
-    df = A.load_results(params, "train")
+    df = R.load_results(params, "train")
     assert len(df) == 2 * 4 * 2 * 3 * 3  # tasks x methods x seeds x iterations x bodies
-    assert list(df.columns[: len(A.RESULT_COLUMNS)]) == list(A.RESULT_COLUMNS)
+    assert list(df.columns[: len(R.RESULT_COLUMNS)]) == list(R.RESULT_COLUMNS)
     assert df["iteration"].dtype == np.int64 and set(df["profile"]) == {"smoke"}
-    tr = A.load_results(params, "transfer")
+    tr = R.load_results(params, "transfer")
     assert set(tr["split"]) == {"unseen"} and set(tr["iteration"]) == {0, 2}
-    assert A.missing_runs(params, "train") == []
+    assert R.missing_runs(params, "train") == []
 
 
 def test_missing_runs_and_profile_filter(tmp_path):
     root = tmp_path / "res"
     _write(root, _rows(seed=0))
     _write(root, _rows(seed=1, profile="cpu"))
-    p = A.check_params("smoke", ["Walker-v0"], ["hm-d", "hm-n"], [0, 1], root, tmp_path / "f")
-    assert A.missing_runs(p, "train") == [("Walker-v0", "hm-d", 1), ("Walker-v0", "hm-n", 0),
+    p = R.check_params("smoke", ["Walker-v0"], ["hm-d", "hm-n"], [0, 1], root, tmp_path / "f")
+    assert R.missing_runs(p, "train") == [("Walker-v0", "hm-d", 1), ("Walker-v0", "hm-n", 0),
                                           ("Walker-v0", "hm-n", 1)]
-    df = A.load_results(p, "train")
+    df = R.load_results(p, "train")
     assert set(df["seed"]) == {0}
-    p2 = A.check_params("paper", ["Walker-v0"], ["hm-d"], None, root, tmp_path / "f")
+    p2 = R.check_params("paper", ["Walker-v0"], ["hm-d"], None, root, tmp_path / "f")
     with pytest.raises(ValueError, match=r"no train results of profile 'paper'.*profile\(s\) \['cpu', 'smoke'\]"):
-        A.load_results(p2, "train")
-    assert A.load_results(p2, "train", require=False).empty
+        R.load_results(p2, "train")
+    assert R.load_results(p2, "train", require=False).empty
 
 
 def test_duplicate_evaluations_keep_the_last(tmp_path):
     df = pd.concat([_rows(), _rows(ret=lambda it, b: 100 + it)], ignore_index=True)
-    out = A.validate_results(df, "train")
+    out = R.validate_results(df, "train")
     assert len(out) == 4 and (out["eval_return"] >= 100).all()
 
 
@@ -126,7 +126,7 @@ def test_duplicate_evaluations_keep_the_last(tmp_path):
 ])
 def test_validate_rejects_malformed_tables(mutate, message):
     with pytest.raises(ValueError) as exc:
-        A.validate_results(mutate(_rows()), "train", source="x.csv")
+        R.validate_results(mutate(_rows()), "train", source="x.csv")
     assert message in str(exc.value) and "x.csv" in str(exc.value)
 
 
@@ -134,39 +134,39 @@ def test_file_must_match_its_path(tmp_path):
     p = _write(tmp_path, _rows(seed=0))
     shutil.copy(p, p.with_name("seed5.csv"))
     with pytest.raises(ValueError, match="another task/method/seed"):
-        A.read_results(tmp_path, "train", ["Walker-v0"], ["hm-d"], [5])
+        R.read_results(tmp_path, "train", ["Walker-v0"], ["hm-d"], [5])
 
 
 def test_paper_curves():
-    pc = A.load_paper_curves()
+    pc = R.load_paper_curves()
     assert set(pc["method"]) == set(METHODS) and set(pc["task"]) == set(TASKS)
-    tr = A.load_paper_curves("train")
-    assert tr["iteration"].max() == 1000 and A.load_paper_curves("finetune")["iteration"].max() == 500
+    tr = R.load_paper_curves("train")
+    assert tr["iteration"].max() == 1000 and R.load_paper_curves("finetune")["iteration"].max() == 500
     walker = tr[(tr.task == "Walker-v0") & (tr.method == "hm-d")]
     assert walker.set_index("iteration").loc[1000, "mean_return"] == pytest.approx(9.74)
     with pytest.raises(ValueError, match="unknown phase"):
-        A.load_paper_curves("test")
+        R.load_paper_curves("test")
 
 
 # ----------------------------------------------------------------------------- aggregation
 
 def test_aggregation_over_bodies_then_seeds():
     df = pd.concat([_rows(seed=0, ret=lambda it, b: it + b), _rows(seed=1, ret=lambda it, b: it + b + 2)])
-    curves = A.per_seed_curves(df)
+    curves = R.per_seed_curves(df)
     # bodies 0, 1: seed 0 at iteration 1 -> (1 + 2) / 2 = 1.5; seed 1 -> 3.5
     got = curves.set_index(["seed", "iteration"])["mean_return"]
     assert got[(0, 1)] == pytest.approx(1.5) and got[(1, 1)] == pytest.approx(3.5)
-    s = A.seed_summary(curves).set_index("iteration")
+    s = R.seed_summary(curves).set_index("iteration")
     assert s.loc[1, "mean"] == pytest.approx(2.5) and s.loc[1, "std"] == pytest.approx(np.std([1.5, 3.5], ddof=1))
     assert s.loc[1, "n_seeds"] == 2 and s.loc[1, "min"] == pytest.approx(1.5)
-    one = A.seed_summary(A.per_seed_curves(_rows()))
+    one = R.seed_summary(R.per_seed_curves(_rows()))
     assert (one["std"] == 0).all()
 
 
 def test_final_returns_table_ours_vs_paper():
     # seed 1 stops at iteration 1: the final iteration every seed reached is 1
     df = pd.concat([_rows(seed=0, iters=(0, 1, 2)), _rows(seed=1, iters=(0, 1), ret=lambda it, b: it + b + 1)])
-    t = A.final_returns_table(df)
+    t = R.final_returns_table(df)
     assert len(t) == 1
     row = t.iloc[0]
     assert row["iteration"] == 1 and row["seeds"] == 2
@@ -178,16 +178,16 @@ def test_final_returns_table_ours_vs_paper():
 def test_transfer_table_zero_shot_is_iteration_zero():
     df = pd.concat([_rows(kind="transfer", method="hm-n", seed=s, iters=(0, 2), ret=lambda it, b: it + b + s)
                     for s in (0, 1)])
-    t = A.transfer_table(df).iloc[0]
+    t = R.transfer_table(df).iloc[0]
     assert t["ours_zero_shot"] == pytest.approx(1.0)  # mean of 0.5 and 1.5
     assert t["ours_finetuned"] == pytest.approx(3.0) and t["iteration"] == 2
     assert t["paper_zero_shot"] == pytest.approx(4.40) and t["paper_finetuned"] == pytest.approx(10.00)
 
 
 def test_tables_are_saved(tmp_path, params):
-    t = A.final_returns_table(A.load_results(params, "train"))
+    t = R.final_returns_table(R.load_results(params, "train"))
     assert list(t["task"].unique()) == ["Walker-v0", "Pusher-v0"]  # paper order
-    paths = A.save_table(t, tmp_path, "tab")
+    paths = R.save_table(t, tmp_path, "tab")
     assert pd.read_csv(paths[0]).shape == t.shape
     md = paths[1].read_text().splitlines()
     assert md[0].startswith("| task | method |") and len(md) == len(t) + 2
@@ -196,105 +196,105 @@ def test_tables_are_saved(tmp_path, params):
 # ----------------------------------------------------------------------------- stable rank
 
 def test_stable_rank_known_values():
-    assert A.stable_rank(np.eye(25)) == pytest.approx(25.0)
-    assert A.stable_rank(np.ones((25, 25)) / 25) == pytest.approx(1.0)
-    assert A.stable_rank(np.diag([2.0, 1.0])) == pytest.approx(1.25)
-    assert A.stable_rank(np.zeros((3, 3))) == 0.0
+    assert R.stable_rank(np.eye(25)) == pytest.approx(25.0)
+    assert R.stable_rank(np.ones((25, 25)) / 25) == pytest.approx(1.0)
+    assert R.stable_rank(np.diag([2.0, 1.0])) == pytest.approx(1.25)
+    assert R.stable_rank(np.zeros((3, 3))) == 0.0
     rng = np.random.default_rng(0)
     a = rng.random((4, 25, 25))
     s = np.linalg.svd(a, compute_uv=False)
-    np.testing.assert_allclose(A.stable_rank(a), (s ** 2).sum(-1) / s[:, 0] ** 2)
-    np.testing.assert_allclose(A.stable_rank(a), np.linalg.norm(a, "fro", axis=(1, 2)) ** 2
+    np.testing.assert_allclose(R.stable_rank(a), (s ** 2).sum(-1) / s[:, 0] ** 2)
+    np.testing.assert_allclose(R.stable_rank(a), np.linalg.norm(a, "fro", axis=(1, 2)) ** 2
                                / np.linalg.norm(a, 2, axis=(1, 2)) ** 2)
     with pytest.raises(ValueError):
-        A.stable_rank(np.ones(3))
+        R.stable_rank(np.ones(3))
 
 
 def test_load_attention_fixture():
-    r = A.load_attention(FIX, "Pusher-v0", "hm-d", 0)
+    r = R.load_attention(FIX, "Pusher-v0", "hm-d", 0)
     assert r.attention.shape == (60, 25, 25) and r.body.shape == (5, 5) and r.robot_pos.shape[:2] == (60, 2)
-    sr = A.stable_rank(r.attention)
+    sr = R.stable_rank(r.attention)
     assert sr[r.peak_step] == pytest.approx(sr.max(), rel=1e-4) and sr[r.valley_step] == pytest.approx(sr.min(), rel=1e-4)
     layer2 = r.table[r.table.layer == 2].sort_values("step")["stable_rank"].to_numpy()
     np.testing.assert_allclose(layer2, sr, rtol=1e-4)  # npz stores float32
     with pytest.raises(ValueError, match="no attention results"):
-        A.load_attention(FIX, "Pusher-v0", "hm-n", 0)
+        R.load_attention(FIX, "Pusher-v0", "hm-n", 0)
 
 
 # ----------------------------------------------------------------------------- figures
 
 def test_figures_written_as_png_and_svg(tmp_path, params):
-    summary = A.aggregate(A.load_results(params, "train"))
-    fig = A.plot_curves(summary, A.load_paper_curves("train"), params.tasks, params.methods)
-    paths = A.save_figure(fig, tmp_path, "curves")
+    summary = R.aggregate(R.load_results(params, "train"))
+    fig = F.plot_curves(summary, R.load_paper_curves("train"), params.tasks, params.methods)
+    paths = F.save_figure(fig, tmp_path, "curves")
     assert [p.suffix for p in paths] == [".png", ".svg"] and all(p.stat().st_size > 1000 for p in paths)
     visible = [ax for ax in fig.axes if ax.get_visible()]
     assert [ax.get_title() for ax in visible] == list(params.tasks)
     # our line + the paper's per method and task
     assert len(visible[0].get_lines()) == 2 * len(params.methods)
     with pytest.raises(ValueError, match="paper_x"):
-        A.plot_curves(summary, None, params.tasks, params.methods, paper_x="log")
-    again = A.save_figure(fig, tmp_path / "again", "curves")
+        F.plot_curves(summary, None, params.tasks, params.methods, paper_x="log")
+    again = F.save_figure(fig, tmp_path / "again", "curves")
     assert again[1].read_bytes() == paths[1].read_bytes()  # SVG bytes depend on the results only
 
 
 def test_paper_curves_rescaled_to_our_run(params):
-    summary = A.aggregate(A.load_results(params, "train"))
-    fig = A.plot_curves(summary, A.load_paper_curves("train"), ["Walker-v0"], ["hm-d"], paper_x="scaled")
+    summary = R.aggregate(R.load_results(params, "train"))
+    fig = F.plot_curves(summary, R.load_paper_curves("train"), ["Walker-v0"], ["hm-d"], paper_x="scaled")
     xs = [line.get_xdata() for line in fig.axes[0].get_lines()]
     assert max(xs[1]) == pytest.approx(4.0)  # paper 0..1000 stretched over our 0..4
     for kwargs in ({"paper_x": "iteration"}, {}):  # the default draws the paper on its own iterations
-        fig = A.plot_curves(summary, A.load_paper_curves("train"), ["Walker-v0"], ["hm-d"], **kwargs)
+        fig = F.plot_curves(summary, R.load_paper_curves("train"), ["Walker-v0"], ["hm-d"], **kwargs)
         assert max(fig.axes[0].get_lines()[1].get_xdata()) == 1000
 
 
 def test_attention_figures(tmp_path):
-    r = A.load_attention(FIX, "Pusher-v0", "hm-d", 0)
-    for name, fig in (("a", A.plot_attention_figure(r)), ("b", A.plot_stable_rank(r)), ("c", A.plot_attention_pair(r))):
-        assert all(p.is_file() for p in A.save_figure(fig, tmp_path, name))
-    paths = A.attention_gif(r, tmp_path / "roll.gif", every=10, mp4=False)
+    r = R.load_attention(FIX, "Pusher-v0", "hm-d", 0)
+    for name, fig in (("a", F.plot_attention_figure(r)), ("b", F.plot_stable_rank(r)), ("c", F.plot_attention_pair(r))):
+        assert all(p.is_file() for p in F.save_figure(fig, tmp_path, name))
+    paths = F.attention_gif(r, tmp_path / "roll.gif", every=10, mp4=False)
     import imageio.v2 as imageio
     frames = imageio.mimread(paths[0])
     assert len(frames) == 6
 
 
 def test_zero_shot_and_bodies_plots(tmp_path, params):
-    t = A.transfer_table(A.load_results(params, "transfer"))
-    A.save_figure(A.plot_zero_shot(t, params.tasks, params.methods), tmp_path, "zs")
+    t = R.transfer_table(R.load_results(params, "transfer"))
+    F.save_figure(F.plot_zero_shot(t, params.tasks, params.methods), tmp_path, "zs")
     body = np.array([[1, 2, 3, 4, 0]] * 5)
-    fig = A.plot_bodies([body] * 7, ncols=5, titles=[str(i) for i in range(7)])
+    fig = F.plot_bodies([body] * 7, ncols=5, titles=[str(i) for i in range(7)])
     assert sum(1 for ax in fig.axes if ax.patches) == 7
 
 
 def test_task_frames_draw_every_task(tmp_path):
-    fig = A.plot_task_frames(TASKS)
+    fig = F.plot_task_frames(TASKS)
     assert [ax.get_title() for ax in fig.axes] == list(TASKS)
     assert all(len(ax.collections) == 2 for ax in fig.axes)  # terrain + moving objects
 
 
 def test_experiment_command_and_run_false(params, capsys):
-    cmd = A.experiment_command("transfer", params)
+    cmd = R.experiment_command("transfer", params)
     assert cmd[1:5] == ["-m", "hmlib", "sweep", "--profile"]
     i = cmd.index("--stages")
     assert cmd[i + 1: i + 4] == ["train", "transfer", "--tasks"] and cmd[i + 4] == "Walker-v0"
     assert "--seeds" not in cmd and cmd[cmd.index("--results-dir") + 1] == str(FIX)
-    att = A.experiment_command("attention", params)
+    att = R.experiment_command("attention", params)
     assert att[att.index("--tasks") + 1: att.index("--methods")] == ["Pusher-v0"]
     assert att[att.index("--methods") + 1: att.index("--results-dir")] == ["hm-d", "hm-n"]
-    walker = A.Params("smoke", ("Walker-v0",), ("hm-d",), None, FIX, params.figures_dir, True)
-    assert A.experiment_command("attention", walker) is None
-    p = A.Params("smoke", ("Walker-v0",), ("hm-d",), (0, 7), params.results_dir, params.figures_dir, False)
-    assert A.run_missing(p, "train") == [("Walker-v0", "hm-d", 7)]  # reported, nothing run
+    walker = R.Params("smoke", ("Walker-v0",), ("hm-d",), None, FIX, params.figures_dir, True)
+    assert R.experiment_command("attention", walker) is None
+    p = R.Params("smoke", ("Walker-v0",), ("hm-d",), (0, 7), params.results_dir, params.figures_dir, False)
+    assert R.run_missing(p, "train") == [("Walker-v0", "hm-d", 7)]  # reported, nothing run
     assert "1 train run(s) missing" in capsys.readouterr().out
     with pytest.raises(ValueError):
-        A.experiment_command("eval", params)
+        R.experiment_command("eval", params)
 
 
 def test_experiment_command_parses_with_the_sweep(params):
     """The command line the notebooks build is accepted by the sweep's own parser (dry run)."""
     import subprocess
 
-    cmd = A.experiment_command("transfer", A.Params("smoke", ("Walker-v0",), ("hm-d",), (0,), params.results_dir,
+    cmd = R.experiment_command("transfer", R.Params("smoke", ("Walker-v0",), ("hm-d",), (0,), params.results_dir,
                                                     params.figures_dir, True))
     out = subprocess.run(cmd + ["--dry-run", "--checkpoint-dir", str(params.figures_dir / "ck")],
                          capture_output=True, text=True)
@@ -354,9 +354,9 @@ def test_fit_aspect():
 def test_replay_golden_agrees_with_evogym():
     pytest.importorskip("hmlib.sim.env")
     case = GOLDEN / "Walker-v0__sample0__random.npz"
-    r = A.replay_golden(case, steps=10)
+    r = F.replay_golden(case, steps=10)
     assert r["ours"].shape == r["evogym"].shape and r["error"].max() < 1e-6
-    assert A.plot_golden([r]).axes
+    assert F.plot_golden([r]).axes
 
 
 def test_attention_without_package_positions_hides_the_package(tmp_path):
@@ -367,10 +367,10 @@ def test_attention_without_package_positions_hides_the_package(tmp_path):
     with np.load(src / "seed0.npz") as z:
         arrays = {k: z[k] for k in z.files if k != "package_pos"}
     np.savez(dst / "seed0.npz", **arrays)
-    r = A.load_attention(tmp_path, "Pusher-v0", "hm-d", 0)
-    scene, pos, hide = A.attention_positions(r)
+    r = R.load_attention(tmp_path, "Pusher-v0", "hm-d", 0)
+    scene, pos, hide = F.attention_positions(r)
     assert hide == ("package",) and pos.shape == (60, len(scene.pos0), 2)
-    fig = A.plot_attention_figure(r)
+    fig = F.plot_attention_figure(r)
     robot_ax = fig.axes[1]
     moving = robot_ax.collections[1]
     assert len(moving.get_paths()) == int((r.body > 0).sum())  # the robot's voxels only
@@ -378,14 +378,14 @@ def test_attention_without_package_positions_hides_the_package(tmp_path):
     arrays["robot_pos"] = np.zeros((60, 2, 100))
     np.savez(dst / "seed0.npz", **arrays)
     with pytest.raises(ValueError, match="holds 100 points, the body has"):
-        A.attention_positions(A.load_attention(tmp_path, "Pusher-v0", "hm-d", 0))
-    assert A.plot_attention_figure(A.load_attention(tmp_path, "Pusher-v0", "hm-d", 0)).axes
+        F.attention_positions(R.load_attention(tmp_path, "Pusher-v0", "hm-d", 0))
+    assert F.plot_attention_figure(R.load_attention(tmp_path, "Pusher-v0", "hm-d", 0)).axes
 
 
 def test_run_true_dry_run_prints_the_sweep(params, capsys):
-    p = A.Params("smoke", ("Pusher-v0",), ("hm-d",), (0,), params.results_dir, params.figures_dir, True,
+    p = R.Params("smoke", ("Pusher-v0",), ("hm-d",), (0,), params.results_dir, params.figures_dir, True,
                  {"checkpoint_dir": str(params.figures_dir / "ck")})
-    A.run_missing(p, "attention", dry_run=True)
+    R.run_missing(p, "attention", dry_run=True)
     out = capsys.readouterr().out
     assert "running: python -m hmlib sweep --profile smoke --stages train attention --tasks Pusher-v0" in out
     assert f"--checkpoint-dir {params.figures_dir / 'ck'}" in out
@@ -395,15 +395,15 @@ def test_run_true_dry_run_prints_the_sweep(params, capsys):
 def test_run_true_makes_the_results_the_notebooks_plot(tmp_path):
     """run=True: the real (smoke) sweep fills an empty results_dir; the plots then read it."""
     pytest.importorskip("hmlib.robots")
-    p = A.check_params("smoke", ["Pusher-v0"], ["hm-d"], [0], tmp_path / "res", tmp_path / "fig", True,
+    p = R.check_params("smoke", ["Pusher-v0"], ["hm-d"], [0], tmp_path / "res", tmp_path / "fig", True,
                        checkpoint_dir=str(tmp_path / "ck"))
-    assert A.run_missing(p, "transfer") == [("Pusher-v0", "hm-d", 0)]
-    assert A.run_missing(p, "attention") == [("Pusher-v0", "hm-d", 0)]
-    assert A.missing_runs(p, "train") == [] and A.missing_runs(p, "transfer") == []
-    t = A.final_returns_table(A.load_results(p, "train"))
+    assert R.run_missing(p, "transfer") == [("Pusher-v0", "hm-d", 0)]
+    assert R.run_missing(p, "attention") == [("Pusher-v0", "hm-d", 0)]
+    assert R.missing_runs(p, "train") == [] and R.missing_runs(p, "transfer") == []
+    t = R.final_returns_table(R.load_results(p, "train"))
     assert len(t) == 1 and np.isfinite(t["ours_final"]).all()
-    z = A.transfer_table(A.load_results(p, "transfer"))
+    z = R.transfer_table(R.load_results(p, "transfer"))
     assert np.isfinite(z["ours_zero_shot"]).all()
-    r = A.load_attention(p.results_dir, "Pusher-v0", "hm-d", 0)
-    A.save_figure(A.plot_attention_figure(r), p.figures_dir, "fig5")
-    assert A.run_missing(p, "train") == []  # second call: nothing missing, the sweep skips it
+    r = R.load_attention(p.results_dir, "Pusher-v0", "hm-d", 0)
+    F.save_figure(F.plot_attention_figure(r), p.figures_dir, "fig5")
+    assert R.run_missing(p, "train") == []  # second call: nothing missing, the sweep skips it

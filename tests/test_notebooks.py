@@ -37,7 +37,7 @@ def test_every_notebook_has_a_parameters_cell():
             assert params["checkpoint_dir"] == '"checkpoints"'
         # the cell after the parameters validates them through hmlib
         after = nb.cells[nb.cells.index(tagged[0]) + 1].source
-        assert "A.check_params(" in after, path.name
+        assert "R.check_params(" in after, path.name
         assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), f"{path.name} has outputs"
 
 

@@ -1,0 +1,659 @@
+"""Results I/O: where every results file lives, loading and checking them, aggregation, tables.
+
+What the notebooks call to read ``results/`` (pandas + numpy, no torch, no Taichi); the plots are in
+:mod:`hmlib.figures`. This module owns the layout of ``results/``, which :mod:`hmlib.experiments`
+(the writer) imports from here (it never imports ``experiments``):
+
+- ``results/train/<task>/<method>/seed<S>.csv``     phase "train",    split "train"
+- ``results/transfer/<task>/<method>/seed<S>.csv``  phase "finetune", split "unseen"; iteration 0 = zero-shot
+- ``results/attention/<task>/<method>/seed<S>.csv`` (+ ``.npz``): stable rank per rollout step and layer
+- ``results/policies/<profile>/<task>/<method>/seed<S>[-finetune].pt``: exported policies
+  (:mod:`hmlib.policies`); the profile is a folder level because a CSV holds rows of several
+  profiles while a file holds one policy.
+
+The paper's digitised mean curves are package data (``hmlib/data/paper_curves.csv``).
+Every function that can meet bad input raises ``ValueError`` with a message that says what to fix.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+import pandas as pd
+
+import hmlib
+from hmlib import TASKS, METHODS
+
+PROJECT_ROOT = Path(hmlib.__file__).resolve().parent.parent
+PAPER_CURVES = Path(hmlib.__file__).resolve().parent / "data" / "paper_curves.csv"
+
+#: methods beyond the paper's four that the models also provide (future-work extensions)
+EXTENSION_METHODS: tuple[str, ...] = ("hm-nd",)
+FALLBACK_PROFILES: tuple[str, ...] = ("smoke", "cpu", "paper")
+
+KINDS: dict[str, tuple[str, str]] = {  # kind -> (phase, split)
+    "train": ("train", "train"),
+    "transfer": ("finetune", "unseen"),
+}
+RESULT_COLUMNS: tuple[str, ...] = (
+    "task", "method", "seed", "profile", "phase", "iteration", "env_steps", "body", "split",
+    "eval_return", "wall_s", "version",
+)
+ATTENTION_COLUMNS: tuple[str, ...] = (
+    "task", "method", "seed", "profile", "body", "step", "layer", "stable_rank", "reward", "version",
+)
+METHOD_LABELS: dict[str, str] = {
+    "hm-d": "HM-D", "hm-n": "HM-N", "hm-nd": "HM-ND", "metamorph": "MetaMorph", "amorpheus": "Amorpheus",
+}
+METHOD_COLORS: dict[str, str] = {
+    "hm-d": "#d62728", "hm-n": "#ff7f0e", "hm-nd": "#8c564b", "metamorph": "#1f77b4", "amorpheus": "#2ca02c",
+}
+
+
+
+# --------------------------------------------------------------------------- parameters
+
+def known_profiles() -> tuple[str, ...]:
+    """Profile names of :mod:`hmlib.config` (``smoke``, ``cpu``, ``paper`` until it exists)."""
+    try:
+        from hmlib import config  # type: ignore[attr-defined]
+    except ImportError:
+        return FALLBACK_PROFILES
+    for name in ("PROFILES", "profiles"):
+        obj = getattr(config, name, None)
+        if isinstance(obj, dict) and obj:
+            return tuple(obj)
+        if isinstance(obj, (list, tuple)) and obj:
+            return tuple(str(p) for p in obj)
+    return FALLBACK_PROFILES
+
+
+def profile_config(profile: str) -> Any | None:
+    """The config object of ``profile`` from :mod:`hmlib.config`, or None where it cannot be had."""
+    try:
+        from hmlib import config  # type: ignore[attr-defined]
+    except ImportError:
+        return None
+    for name in ("get_profile", "profile", "load_profile"):
+        fn = getattr(config, name, None)
+        if callable(fn):
+            try:
+                return fn(profile)
+            except Exception:  # noqa: BLE001 - any failure means "unknown here"
+                return None
+    obj = getattr(config, "PROFILES", None)
+    if isinstance(obj, dict):
+        return obj.get(profile)
+    return None
+
+
+def resolve_path(path: str | Path) -> Path:
+    """An absolute path; a relative one is taken relative to the project root (the folder holding hmlib/).
+
+    This makes ``results_dir="results"`` mean the same folder whether a notebook runs from the
+    project root (``make``, ``python -m hmlib notebooks``) or from ``notebooks/`` (Jupyter).
+    """
+    p = Path(path).expanduser()
+    return p if p.is_absolute() else (PROJECT_ROOT / p)
+
+
+def _split_list(text: str) -> list[Any]:
+    """ "a,b" or '["a", "b"]' (what `papermill -p` passes) -> ["a", "b"]."""
+    text = text.strip()
+    if text.startswith("[") or text.startswith("("):
+        import ast
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            raise ValueError(f"cannot read {text!r} as a list") from None
+        return list(value) if isinstance(value, (list, tuple)) else [value]
+    return [v.strip() for v in text.split(",") if v.strip()]
+
+
+def _as_names(value: Any, known: Sequence[str], what: str) -> tuple[str, ...]:
+    if value is None or (isinstance(value, str) and value.lower() == "all"):
+        return tuple(known)
+    if isinstance(value, str):
+        value = _split_list(value)
+    try:
+        names = [str(v) for v in value]
+    except TypeError:
+        raise ValueError(f"{what}s must be a list of names or 'all', got {value!r}") from None
+    if not names:
+        raise ValueError(f"no {what} given; known {what}s: {', '.join(known)}")
+    bad = [n for n in names if n not in known]
+    if bad:
+        raise ValueError(f"unknown {what}{'s' if len(bad) > 1 else ''} {', '.join(map(repr, bad))}; "
+                         f"known {what}s: {', '.join(known)}")
+    return tuple(dict.fromkeys(names))
+
+
+def _as_seeds(value: Any) -> tuple[int, ...] | None:
+    if value is None or (isinstance(value, str) and value.lower() == "all"):
+        return None
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        value = [value]
+    if isinstance(value, str):
+        value = _split_list(value)
+    try:
+        seeds = [int(v) for v in value]
+        ok = all(float(v) == int(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"seeds must be a list of non-negative integers or 'all', got {value!r}") from None
+    if not ok or any(s < 0 for s in seeds) or not seeds:
+        raise ValueError(f"seeds must be a list of non-negative integers or 'all', got {value!r}")
+    return tuple(dict.fromkeys(seeds))
+
+
+@dataclass(frozen=True)
+class Params:
+    """The validated parameters of a notebook (see :func:`check_params`)."""
+
+    profile: str
+    tasks: tuple[str, ...]
+    methods: tuple[str, ...]
+    seeds: tuple[int, ...] | None  # None = every seed the results hold
+    results_dir: Path
+    figures_dir: Path
+    run: bool
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def describe(self) -> str:
+        seeds = "all found" if self.seeds is None else ", ".join(map(str, self.seeds))
+        return (f"profile={self.profile}  run={self.run}\n"
+                f"tasks:   {', '.join(self.tasks)}\nmethods: {', '.join(self.methods)}\nseeds:   {seeds}\n"
+                f"results: {self.results_dir}\nfigures: {self.figures_dir}")
+
+
+def check_params(profile: str, tasks: Any = None, methods: Any = None, seeds: Any = None,
+                 results_dir: str | Path = "results", figures_dir: str | Path = "figures",
+                 run: bool = False, *, task_choices: Sequence[str] | None = None,
+                 method_choices: Sequence[str] | None = None, **extra: Any) -> Params:
+    """Validate a notebook's parameters; the first code cell of every notebook calls this.
+
+    ``tasks``/``methods``: a list, a comma-separated string or None/"all" (all of them);
+    ``seeds``: a list of ints or None/"all" (every seed found in results_dir);
+    ``task_choices``/``method_choices`` narrow the allowed names (e.g. the HM methods for attention).
+    ``results_dir`` must exist unless ``run`` is true (then it is created); ``figures_dir`` is created.
+    Raises ValueError naming the bad parameter and the allowed values.
+    """
+    profiles = known_profiles()
+    if not isinstance(profile, str) or profile not in profiles:
+        raise ValueError(f"unknown profile {profile!r}; known profiles: {', '.join(profiles)}")
+    if not isinstance(run, (bool, np.bool_)):
+        raise ValueError(f"run must be True or False, got {run!r}")
+    t = _as_names(tasks, tuple(task_choices) if task_choices else TASKS, "task")
+    if methods is None or (isinstance(methods, str) and methods.lower() == "all"):
+        m = tuple(method_choices) if method_choices else METHODS  # "all" = the paper's four
+    else:
+        m = _as_names(methods, tuple(method_choices) if method_choices else METHODS + EXTENSION_METHODS, "method")
+    s = _as_seeds(seeds)
+    rdir = resolve_path(results_dir)
+    if not rdir.is_dir():
+        if rdir.exists():
+            raise ValueError(f"results_dir {str(rdir)!r} is not a folder")
+        if not run:
+            raise ValueError(f"results_dir {str(rdir)!r} does not exist: run the experiments first "
+                             f"(`make reproduce PROFILE={profile}`) or set run=True")
+        rdir.mkdir(parents=True)
+    fdir = resolve_path(figures_dir)
+    fdir.mkdir(parents=True, exist_ok=True)
+    return Params(profile, t, m, s, rdir, fdir, bool(run), dict(extra))
+
+
+# --------------------------------------------------------------------------- loading
+
+def result_path(results_dir: str | Path, kind: str, task: str, method: str, seed: int, ext: str = "csv") -> Path:
+    """``<results_dir>/<kind>/<task>/<method>/seed<seed>.<ext>``."""
+    if kind not in (*KINDS, "attention"):
+        raise ValueError(f"unknown results kind {kind!r}; known: train, transfer, attention")
+    return Path(results_dir) / kind / task / method / f"seed{int(seed)}.{ext}"
+
+
+def policy_path(results_dir: str | Path, profile: str, task: str, method: str, seed: int,
+                finetune: bool = False) -> Path:
+    """``<results_dir>/policies/<profile>/<task>/<method>/seed<S>[-finetune].pt`` (an exported policy).
+
+    The profile is a folder level (unlike the CSVs, which hold rows of several profiles): one file
+    holds one policy."""
+    return Path(results_dir) / "policies" / str(profile) / task / method / \
+        f"seed{int(seed)}{'-finetune' if finetune else ''}.pt"
+
+
+def found_seeds(results_dir: str | Path, kind: str, task: str, method: str) -> list[int]:
+    """Seeds with a result file for (kind, task, method), sorted."""
+    folder = Path(results_dir) / kind / task / method
+    out = []
+    for p in folder.glob("seed*.csv"):
+        try:
+            out.append(int(p.stem[4:]))
+        except ValueError:
+            continue
+    return sorted(out)
+
+
+def validate_results(df: pd.DataFrame, kind: str, source: str = "results") -> pd.DataFrame:
+    """Check columns, names and numbers of a train/transfer table; return it typed, duplicates dropped.
+
+    A resumed run may evaluate the same iteration twice: the last row of each
+    (task, method, seed, profile, iteration, body) wins.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"unknown results kind {kind!r}; known: {', '.join(KINDS)}")
+    missing = [c for c in RESULT_COLUMNS if c not in df.columns]
+    if missing:
+        raise ValueError(f"{source}: missing column(s) {', '.join(missing)}; expected {', '.join(RESULT_COLUMNS)}")
+    if df.empty:
+        return df.loc[:, list(RESULT_COLUMNS)].copy()
+    df = df.copy()
+    for col in ("seed", "iteration", "body"):
+        num = pd.to_numeric(df[col], errors="coerce")
+        if num.isna().any() or (num < 0).any() or (num != np.floor(num)).any():
+            raise ValueError(f"{source}: column {col!r} must hold non-negative integers")
+        df[col] = num.astype("int64")
+    for col in ("env_steps", "eval_return", "wall_s"):
+        num = pd.to_numeric(df[col], errors="coerce")
+        if col == "eval_return" and not np.isfinite(num.to_numpy(dtype=float)).all():
+            raise ValueError(f"{source}: eval_return holds non-numbers or non-finite values")
+        df[col] = num.astype("float64")
+    phase, split = KINDS[kind]
+    bad_phase = set(df["phase"].astype(str)) - {phase}
+    if bad_phase:
+        raise ValueError(f"{source}: phase must be {phase!r} for {kind} results, found {sorted(bad_phase)}")
+    bad_split = set(df["split"].astype(str)) - {split}
+    if bad_split:
+        raise ValueError(f"{source}: split must be {split!r} for {kind} results, found {sorted(bad_split)}")
+    for col, known in (("task", TASKS), ("method", METHODS + EXTENSION_METHODS)):
+        bad = set(df[col].astype(str)) - set(known)
+        if bad:
+            raise ValueError(f"{source}: unknown {col}(s) {sorted(bad)}")
+    for col in ("task", "method", "profile", "phase", "split", "version"):
+        df[col] = df[col].astype(str)
+    key = ["task", "method", "seed", "profile", "iteration", "body"]
+    df = df.drop_duplicates(subset=key, keep="last").sort_values(key, kind="stable").reset_index(drop=True)
+    return df.loc[:, list(RESULT_COLUMNS) + [c for c in df.columns if c not in RESULT_COLUMNS]]
+
+
+def read_results(results_dir: str | Path, kind: str, tasks: Iterable[str] = TASKS,
+                 methods: Iterable[str] = METHODS, seeds: Iterable[int] | None = None,
+                 profile: str | None = None) -> pd.DataFrame:
+    """All rows of ``kind`` ("train" | "transfer") for the given tasks/methods/seeds (None = all found).
+
+    ``profile`` keeps only rows of that profile. Returns the validated tidy table (maybe empty).
+    """
+    frames = []
+    for task in tasks:
+        for method in methods:
+            for seed in (found_seeds(results_dir, kind, task, method) if seeds is None else seeds):
+                path = result_path(results_dir, kind, task, method, seed)
+                if not path.is_file() or path.stat().st_size == 0:
+                    continue
+                try:
+                    df = pd.read_csv(path)
+                except pd.errors.EmptyDataError:
+                    continue
+                except Exception as exc:  # noqa: BLE001
+                    raise ValueError(f"{path}: cannot be read as CSV ({exc})") from exc
+                df = validate_results(df, kind, source=str(path))
+                if ((df["task"] != task) | (df["method"] != method) | (df["seed"] != int(seed))).any():
+                    raise ValueError(f"{path}: rows name another task/method/seed than the file's path")
+                frames.append(df)
+    if not frames:
+        return validate_results(pd.DataFrame(columns=list(RESULT_COLUMNS)), kind)
+    df = pd.concat(frames, ignore_index=True)
+    if profile is not None:
+        df = df[df["profile"] == profile].reset_index(drop=True)
+    return df
+
+
+def load_results(params: Params, kind: str, *, require: bool = True) -> pd.DataFrame:
+    """The rows of ``kind`` for a notebook's parameters; with ``require``, ValueError when there are none.
+
+    Prints which (task, method, seed) runs are missing so a figure with gaps says so.
+    """
+    df = read_results(params.results_dir, kind, params.tasks, params.methods, params.seeds, params.profile)
+    missing = missing_runs(params, kind, df)
+    if df.empty:
+        if require:
+            others = read_results(params.results_dir, kind, params.tasks, params.methods, params.seeds)
+            hint = ""
+            if not others.empty:
+                hint = f" (there are {kind} rows of profile(s) {sorted(others['profile'].unique())})"
+            raise ValueError(f"no {kind} results of profile {params.profile!r} in {params.results_dir}{hint}; "
+                             f"run `make reproduce PROFILE={params.profile}` or set run=True")
+        return df
+    if missing:
+        shown = ", ".join(f"{t}/{m}/seed{s}" for t, m, s in missing[:8])
+        more = f" and {len(missing) - 8} more" if len(missing) > 8 else ""
+        print(f"note: {len(missing)} {kind} run(s) missing for profile {params.profile}: {shown}{more}")
+    return df
+
+
+def missing_runs(params: Params, kind: str, df: pd.DataFrame | None = None) -> list[tuple[str, str, int]]:
+    """(task, method, seed) combinations asked for by ``params`` with no row of its profile.
+
+    With ``params.seeds`` None, the seeds are those of the profile's config (if known) or else the
+    union of seeds found for any task/method, so a run missing for one method is still reported.
+    """
+    if df is None:
+        df = read_results(params.results_dir, kind, params.tasks, params.methods, params.seeds, params.profile)
+    seeds = params.seeds
+    if seeds is None:
+        seeds = profile_seeds(params.profile) or tuple(sorted(set(df["seed"].tolist()))) or ()
+    have = set(zip(df["task"], df["method"], df["seed"].astype(int)))
+    return [(t, m, int(s)) for t in params.tasks for m in params.methods for s in seeds if (t, m, int(s)) not in have]
+
+
+def profile_seeds(profile: str) -> tuple[int, ...] | None:
+    """The seeds a profile runs (from hmlib.config), or None when unknown."""
+    cfg = profile_config(profile)
+    if cfg is None:
+        return None
+    for name in ("seeds", "n_seeds", "num_seeds"):
+        val = cfg.get(name) if isinstance(cfg, dict) else getattr(cfg, name, None)
+        if val is None:
+            continue
+        if isinstance(val, int):
+            return tuple(range(val))
+        try:
+            return tuple(int(v) for v in val)
+        except TypeError:
+            continue
+    return None
+
+
+def load_paper_curves(phase: str | None = None, path: str | Path = PAPER_CURVES) -> pd.DataFrame:
+    """The paper's digitised mean curves: columns phase, task, method, iteration, mean_return.
+
+    ``phase``: "train" | "finetune" | None (both). Method names are mapped to ours (e.g. "HM-D" -> "hm-d").
+    """
+    df = pd.read_csv(path)
+    need = ["phase", "task", "method", "iteration", "mean_return"]
+    if any(c not in df.columns for c in need):
+        raise ValueError(f"{path}: expected columns {need}, found {list(df.columns)}")
+    alias = {v.lower(): k for k, v in METHOD_LABELS.items()}
+    df["method"] = df["method"].astype(str).map(lambda m: alias.get(m.lower(), m.lower()))
+    if phase is not None:
+        if phase not in ("train", "finetune"):
+            raise ValueError(f"unknown phase {phase!r}; known: train, finetune")
+        df = df[df["phase"] == phase]
+    return df.sort_values(["phase", "task", "method", "iteration"]).reset_index(drop=True)
+
+
+# --------------------------------------------------------------------------- aggregation
+
+def per_seed_curves(df: pd.DataFrame) -> pd.DataFrame:
+    """Mean return over bodies per evaluation: one row per (task, method, seed, iteration).
+
+    Columns: task, method, seed, iteration, env_steps, mean_return, n_bodies.
+    """
+    if df.empty:
+        return pd.DataFrame(columns=["task", "method", "seed", "iteration", "env_steps", "mean_return", "n_bodies"])
+    g = df.groupby(["task", "method", "seed", "iteration"], sort=True)
+    out = g.agg(env_steps=("env_steps", "max"), mean_return=("eval_return", "mean"),
+                n_bodies=("body", "nunique")).reset_index()
+    return out
+
+
+def seed_summary(curves: pd.DataFrame) -> pd.DataFrame:
+    """Mean and spread over seeds of :func:`per_seed_curves`: one row per (task, method, iteration).
+
+    Columns: task, method, iteration, env_steps, mean, std (sample std over seeds; 0 for one seed),
+    min, max, n_seeds.
+    """
+    cols = ["task", "method", "iteration", "env_steps", "mean", "std", "min", "max", "n_seeds"]
+    if curves.empty:
+        return pd.DataFrame(columns=cols)
+    g = curves.groupby(["task", "method", "iteration"], sort=True)
+    out = g.agg(env_steps=("env_steps", "mean"), mean=("mean_return", "mean"), std=("mean_return", "std"),
+                min=("mean_return", "min"), max=("mean_return", "max"),
+                n_seeds=("seed", "nunique")).reset_index()
+    out["std"] = out["std"].fillna(0.0)
+    return out[cols]
+
+
+def aggregate(df: pd.DataFrame) -> pd.DataFrame:
+    """Bodies then seeds: ``seed_summary(per_seed_curves(df))``."""
+    return seed_summary(per_seed_curves(df))
+
+
+def _last_fraction(values: pd.Series, iterations: pd.Series, frac: float = 0.2) -> float:
+    if len(values) == 0:
+        return math.nan
+    hi, lo = iterations.max(), iterations.min()
+    cut = hi - frac * (hi - lo)
+    return float(values[iterations >= cut].mean())
+
+
+def final_returns_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> pd.DataFrame:
+    """Final training return per (task, method), ours vs the paper's.
+
+    ``df``: train rows. Ours = the mean over seeds of the body-mean return at the last iteration
+    every seed reached (± sample std over seeds) and the mean over the last 20% of iterations;
+    paper = its curve at its last iteration (1000) and over its last 20% (800-1000).
+    """
+    curves = per_seed_curves(df)
+    if paper is None:
+        paper = load_paper_curves("train")
+    rows = []
+    for (task, method), c in curves.groupby(["task", "method"], sort=False):
+        last = int(c.groupby("seed")["iteration"].max().min())
+        at = c[c["iteration"] == last]["mean_return"]
+        seedwise = c.groupby("iteration")["mean_return"].mean()
+        p = paper[(paper["task"] == task) & (paper["method"] == method)]
+        rows.append(dict(
+            task=task, method=method, iteration=last, seeds=int(c["seed"].nunique()),
+            ours_final=float(at.mean()), ours_std=float(at.std(ddof=1)) if len(at) > 1 else 0.0,
+            ours_last20=_last_fraction(seedwise.reset_index(drop=True), pd.Series(seedwise.index)),
+            paper_final=float(p.loc[p["iteration"].idxmax(), "mean_return"]) if len(p) else math.nan,
+            paper_last20=_last_fraction(p["mean_return"].reset_index(drop=True),
+                                        p["iteration"].reset_index(drop=True)) if len(p) else math.nan,
+        ))
+    return _order(pd.DataFrame(rows))
+
+
+def transfer_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> pd.DataFrame:
+    """Zero-shot (iteration 0) and fine-tuned (last iteration) returns on the unseen bodies, ours vs paper."""
+    curves = per_seed_curves(df)
+    if paper is None:
+        paper = load_paper_curves("finetune")
+    rows = []
+    for (task, method), c in curves.groupby(["task", "method"], sort=False):
+        z = c[c["iteration"] == 0]["mean_return"]
+        last = int(c.groupby("seed")["iteration"].max().min())
+        f = c[c["iteration"] == last]["mean_return"]
+        p = paper[(paper["task"] == task) & (paper["method"] == method)]
+        pz = p[p["iteration"] == 0]["mean_return"]
+        rows.append(dict(
+            task=task, method=method, seeds=int(c["seed"].nunique()),
+            ours_zero_shot=float(z.mean()) if len(z) else math.nan,
+            ours_zero_shot_std=float(z.std(ddof=1)) if len(z) > 1 else 0.0,
+            paper_zero_shot=float(pz.iloc[0]) if len(pz) else math.nan,
+            iteration=last, ours_finetuned=float(f.mean()),
+            ours_finetuned_std=float(f.std(ddof=1)) if len(f) > 1 else 0.0,
+            paper_finetuned=float(p.loc[p["iteration"].idxmax(), "mean_return"]) if len(p) else math.nan,
+        ))
+    return _order(pd.DataFrame(rows))
+
+
+def _order(table: pd.DataFrame) -> pd.DataFrame:
+    if table.empty:
+        return table
+    t_rank = {t: i for i, t in enumerate(TASKS)}
+    m_rank = {m: i for i, m in enumerate(METHODS + EXTENSION_METHODS)}
+    table = table.sort_values(["task", "method"], key=lambda s: s.map(t_rank if s.name == "task" else m_rank))
+    return table.reset_index(drop=True)
+
+
+def save_table(table: pd.DataFrame, figures_dir: str | Path, name: str) -> list[Path]:
+    """Write ``table`` as ``<name>.csv`` and ``<name>.md`` (a Markdown table, 2 decimals)."""
+    figures_dir = Path(figures_dir)
+    figures_dir.mkdir(parents=True, exist_ok=True)
+    csv = figures_dir / f"{name}.csv"
+    md = figures_dir / f"{name}.md"
+    table.to_csv(csv, index=False)
+    md.write_text(to_markdown(table) + "\n")
+    return [csv, md]
+
+
+def to_markdown(table: pd.DataFrame, digits: int = 2) -> str:
+    """A GitHub Markdown table (no tabulate dependency)."""
+    def fmt(v: Any) -> str:
+        if isinstance(v, (float, np.floating)):
+            return "" if math.isnan(v) else f"{v:.{digits}f}"
+        return str(v)
+    head = "| " + " | ".join(map(str, table.columns)) + " |"
+    sep = "|" + "|".join("---" for _ in table.columns) + "|"
+    body = ["| " + " | ".join(fmt(v) for v in row) + " |" for row in table.itertuples(index=False)]
+    return "\n".join([head, sep, *body])
+
+
+# --------------------------------------------------------------------------- stable rank + attention
+
+def stable_rank(a: np.ndarray) -> np.ndarray | float:
+    """sr(A) = ||A||_F^2 / ||A||_2^2 = sum(sigma_i^2) / sigma_max^2.
+
+    a: [..., n, m] -> [...] (a float for one matrix). The all-zero matrix has stable rank 0.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim < 2:
+        raise ValueError(f"stable_rank needs matrices [..., n, m], got shape {a.shape}")
+    s = np.linalg.svd(a, compute_uv=False)  # [..., k]
+    num = (s ** 2).sum(-1)
+    den = s.max(-1) ** 2
+    out = np.divide(num, den, out=np.zeros_like(num), where=den > 0)
+    return float(out) if out.ndim == 0 else out
+
+
+@dataclass
+class AttentionRun:
+    """One attention rollout (see results/attention): the CSV rows and the npz arrays."""
+
+    table: pd.DataFrame           # step, layer, stable_rank, reward, ...
+    attention: np.ndarray         # [T, 25, 25]
+    body: np.ndarray              # [5, 5]
+    robot_pos: np.ndarray | None  # [T', 2, n]
+    peak_step: int
+    valley_step: int
+    arrays: dict[str, np.ndarray]  # every npz array (package_pos etc. when written)
+    source: Path
+
+
+def load_attention(results_dir: str | Path, task: str, method: str, seed: int) -> AttentionRun:
+    """Read ``results/attention/<task>/<method>/seed<S>.{csv,npz}`` and check shapes."""
+    csv = result_path(results_dir, "attention", task, method, seed)
+    npz = csv.with_suffix(".npz")
+    if not csv.is_file() or not npz.is_file():
+        raise ValueError(f"no attention results at {csv} (+ .npz): run "
+                         f"`python -m hmlib attention --task {task} --method {method} --seed {seed}` or set run=True")
+    table = pd.read_csv(csv)
+    miss = [c for c in ATTENTION_COLUMNS if c not in table.columns]
+    if miss:
+        raise ValueError(f"{csv}: missing column(s) {', '.join(miss)}")
+    with np.load(npz) as z:
+        arrays = {k: z[k] for k in z.files}
+    for k in ("attention", "body"):
+        if k not in arrays:
+            raise ValueError(f"{npz}: missing array {k!r} (has {sorted(arrays)})")
+    att = np.asarray(arrays["attention"], dtype=np.float64)
+    if att.ndim != 3 or att.shape[1:] != (25, 25):
+        raise ValueError(f"{npz}: attention must be [T, 25, 25], got {att.shape}")
+    body = np.asarray(arrays["body"]).astype(np.int64)
+    if body.shape != (5, 5):
+        raise ValueError(f"{npz}: body must be [5, 5], got {body.shape}")
+    sr = stable_rank(att)
+    peak = int(arrays["peak_step"]) if "peak_step" in arrays else int(np.argmax(sr))
+    valley = int(arrays["valley_step"]) if "valley_step" in arrays else int(np.argmin(sr))
+    for name, step in (("peak_step", peak), ("valley_step", valley)):
+        if not 0 <= step < len(att):
+            raise ValueError(f"{npz}: {name}={step} outside the rollout (0..{len(att) - 1})")
+    rp = arrays.get("robot_pos")
+    if rp is not None and (rp.ndim != 3 or rp.shape[1] != 2):
+        raise ValueError(f"{npz}: robot_pos must be [T, 2, n], got {rp.shape}")
+    return AttentionRun(table, att, body, rp, peak, valley, arrays, csv)
+
+
+def find_attention_runs(params: Params) -> list[tuple[str, str, int]]:
+    """(task, method, seed) with attention results for the notebook's tasks/methods/seeds."""
+    out = []
+    for t in params.tasks:
+        for m in params.methods:
+            for s in (found_seeds(params.results_dir, "attention", t, m) if params.seeds is None else params.seeds):
+                if result_path(params.results_dir, "attention", t, m, s).is_file():
+                    out.append((t, m, int(s)))
+    return out
+
+
+
+# --------------------------------------------------------------------------- running missing experiments
+
+#: sweep stages each kind of results needs (transfer and attention start from a trained run)
+STAGES: dict[str, tuple[str, ...]] = {
+    "train": ("train",), "transfer": ("train", "transfer"), "attention": ("train", "attention"),
+}
+#: the sweep analyses attention on these only (hmlib.experiments.sweep)
+ATTENTION_TASKS: tuple[str, ...] = ("Pusher-v0",)
+ATTENTION_METHODS: tuple[str, ...] = ("hm-d", "hm-n", "hm-nd")
+
+
+def experiment_command(kind: str, params: Params, *, extra: Sequence[str] = ()) -> list[str] | None:
+    """The ``python -m hmlib sweep`` command line that produces ``kind`` results for ``params``
+    (None when the sweep has nothing to run for them, e.g. attention outside Pusher/HM).
+
+    The sweep is resumable: it skips complete stages and continues incomplete ones, printing progress.
+    Checkpoints go to ``params.extra["checkpoint_dir"]`` (the notebooks' ``checkpoint_dir``
+    parameter, relative to the project root) or else the sweep's default ``checkpoints/``.
+    """
+    import sys
+    if kind not in STAGES:
+        raise ValueError(f"unknown results kind {kind!r}; known: {', '.join(STAGES)}")
+    tasks, methods = list(params.tasks), list(params.methods)
+    if kind == "attention":
+        tasks = [t for t in tasks if t in ATTENTION_TASKS]
+        methods = [m for m in methods if m in ATTENTION_METHODS]
+    if not tasks or not methods:
+        return None
+    cmd = [sys.executable, "-m", "hmlib", "sweep", "--profile", params.profile, "--stages", *STAGES[kind],
+           "--tasks", *tasks, "--methods", *methods]
+    if params.seeds is not None:
+        cmd += ["--seeds", *map(str, params.seeds)]
+    cmd += ["--results-dir", str(params.results_dir)]
+    if params.extra.get("checkpoint_dir"):
+        cmd += ["--checkpoint-dir", str(resolve_path(params.extra["checkpoint_dir"]))]
+    return cmd + list(extra)
+
+
+def run_missing(params: Params, kind: str, *, dry_run: bool = False) -> list[tuple[str, str, int]]:
+    """With ``params.run``: run the resumable sweep for ``kind`` (it skips what is complete and
+    continues what is not). Without it only report what is missing. Returns the (task, method,
+    seed) that had no results before. Raises RuntimeError when the sweep fails.
+    """
+    import subprocess
+    if kind == "attention":
+        seeds = params.seeds or profile_seeds(params.profile) or (0,)
+        missing = [(t, m, int(s)) for t in params.tasks for m in params.methods for s in seeds
+                   if t in ATTENTION_TASKS and m in ATTENTION_METHODS
+                   and not result_path(params.results_dir, "attention", t, m, s, "npz").is_file()]
+    elif kind in KINDS:
+        missing = missing_runs(params, kind)
+    else:
+        raise ValueError(f"unknown results kind {kind!r}; known: train, transfer, attention")
+    if not params.run:
+        if missing:
+            print(f"run=False: {len(missing)} {kind} run(s) missing; plotting what {params.results_dir} holds")
+        return missing
+    cmd = experiment_command(kind, params)
+    if cmd is None:
+        print(f"run=True: the sweep makes no {kind} results for these tasks/methods; nothing to run")
+        return missing
+    print("running: python " + " ".join(cmd[1:]), flush=True)
+    if dry_run:
+        return missing
+    proc = subprocess.run(cmd, cwd=PROJECT_ROOT)
+    if proc.returncode != 0:
+        raise RuntimeError(f"`python {' '.join(cmd[1:])}` failed with exit code {proc.returncode} "
+                           f"(logs next to the checkpoints, checkpoints/{params.profile}/...)")
+    return missing
