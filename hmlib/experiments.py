@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import inspect
 import io
 import json
 import os
@@ -47,13 +46,13 @@ import numpy as np
 
 import hmlib
 from hmlib.config import PROFILES, Profile, get_profile, threads_from_env
+from hmlib.policies import EVAL_SEED  # noqa: F401  the evaluation envs' reset seed (Catcher offsets per episode index)
 from hmlib.results import ATTENTION_COLUMNS, RESULT_COLUMNS, policy_path, result_path  # noqa: F401 (the layout)
 from hmlib.results import stable_rank  # noqa: F401  (re-exported: sr(A) = ||A||_F^2 / ||A||_2^2)
 EXTRA_METHODS: tuple[str, ...] = ("hm-nd",)
 KNOWN_METHODS: tuple[str, ...] = tuple(hmlib.METHODS) + EXTRA_METHODS
 HM_METHODS: tuple[str, ...] = ("hm-d", "hm-n", "hm-nd")
 CHECKPOINT_FORMAT = 1
-EVAL_SEED = 20240801  # the evaluation envs' reset seed (fixed: Catcher offsets per episode index)
 
 
 # ----------------------------------------------------------------------------- validation, paths
@@ -200,19 +199,12 @@ def _eval_episodes(task: str, profile: Profile) -> int:
 
 
 def _make_evaluator(task: str, bodies: Sequence[np.ndarray], profile: Profile, threads: int, arch: str) -> Any:
-    from hmlib.ppo import Evaluator
+    """The run's evaluation: :func:`hmlib.policies.make_evaluator` (fixed seed; Catcher offsets fixed
+    per episode index) with the profile's episodes and step cap."""
+    from hmlib.policies import make_evaluator
 
-    k = _eval_episodes(task, profile)
-    env = make_vecenv(task, bodies, copies=k, seed=EVAL_SEED, threads=threads, arch=arch)
-    options = None
-    if task == "Catcher-v0" and "catcher_offsets" in inspect.signature(env.reset).parameters:
-        # episode index j of every body gets the same offsets, drawn like Evogym from Random(EVAL_SEED + j)
-        from hmlib.sim.env import draw_catcher_offsets
-
-        offsets = np.array([draw_catcher_offsets(random.Random(EVAL_SEED + j)) for j in range(k)], dtype=np.int64)
-        options = {"catcher_offsets": np.tile(offsets, (len(bodies), 1))}  # env e = body e // k, episode e % k
-    return Evaluator(env, bodies, episodes=k, seed=EVAL_SEED, max_steps=profile.eval_max_steps,
-                     reset_options=options)
+    return make_evaluator(task, bodies, _eval_episodes(task, profile), max_steps=profile.eval_max_steps,
+                          threads=threads, arch=arch)
 
 
 def _bodies_tensor(bodies: Sequence[np.ndarray]) -> Any:
@@ -397,6 +389,7 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
                                                               robot_bodies(task, "train", prof.n_train_bodies)),
                         stage.latest)
         print(f"train {task} {method} seed{seed} ({prof.name}) is complete: nothing to do")
+        _export_if_missing(results_dir, checkpoint_dir, prof, task, method, seed, finetune=False)
         return stage.csv_path
     bodies = robot_bodies(task, "train", prof.n_train_bodies)
     ident = _ident("train", task, method, seed, prof, bodies)
@@ -410,6 +403,8 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
         _ppo_loop(stage, trainer, evaluator, ident, prof, seed, device, state, progress)
     finally:
         _close(env, evaluator.env)
+    export_policy(task, method, seed, prof.name, finetune=stage.kind == "finetune", results_dir=results_dir,
+                  checkpoint_dir=checkpoint_dir)
     return stage.csv_path
 
 
@@ -448,6 +443,7 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     st = read_status(stage.status)
     if resume and st and st.get("complete") and stage.latest.exists():
         print(f"transfer {task} {method} seed{seed} ({prof.name}) is complete: nothing to do")
+        _export_if_missing(results_dir, checkpoint_dir, prof, task, method, seed, finetune=True)
         return stage.csv_path
     trained = load_checkpoint(src)
     _check_identity(trained, _ident("train", task, method, seed, prof,
@@ -471,7 +467,58 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
         _ppo_loop(stage, trainer, evaluator, ident, prof, seed, device, state, progress)
     finally:
         _close(env, evaluator.env)
+    export_policy(task, method, seed, prof.name, finetune=stage.kind == "finetune", results_dir=results_dir,
+                  checkpoint_dir=checkpoint_dir)
     return stage.csv_path
+
+
+# ----------------------------------------------------------------------------- exported policies
+
+
+def export_policy(task: str, method: str, seed: int = 0, profile: str = "cpu", finetune: bool = False,
+                  source: str = "latest", results_dir: str | Path = "results",
+                  checkpoint_dir: str | Path = "checkpoints") -> Path:
+    """Write the policy file of a run's checkpoint; returns its path
+    (:func:`hmlib.results.policy_path`; format: :mod:`hmlib.policies`).
+
+    ``finetune``: the fine-tuning checkpoint (``finetune_<source>.pt``) instead of training's
+    (``<source>.pt``); ``source``: "latest" (the final weights) or "best". The other split's bodies
+    come from the task's robot set. Runs at the end of every finished train / transfer run."""
+    from hmlib.policies import from_checkpoint
+
+    prof = validate(task, method, seed, profile)
+    if source not in ("latest", "best"):
+        raise ValueError(f"source must be 'latest' or 'best', got {source!r}")
+    name = f"{'finetune_' if finetune else ''}{source}"
+    src = checkpoint_path(checkpoint_dir, prof.name, task, method, seed) / f"{name}.pt"
+    if not src.exists():
+        stage = "transfer" if finetune else "train"
+        raise ValueError(f"no checkpoint {src} to export: run `python -m hmlib {stage} --task {task} --method "
+                         f"{method} --seed {seed} --profile {prof.name}` first (or pass --checkpoint-dir)")
+    ck = load_checkpoint(src)
+    want = dict(kind="finetune" if finetune else "train", task=task, method=method, seed=int(seed), profile=prof.name)
+    diff = [f"{k}: checkpoint has {ck.get(k)!r}, asked for {v!r}" for k, v in want.items() if ck.get(k) != v]
+    if diff:
+        raise ValueError(f"checkpoint {src} is not the asked run: " + "; ".join(diff))
+    cfg = ck.get("config") or {}
+    n_train = int(cfg.get("n_train_bodies", prof.n_train_bodies))
+    n_unseen = int(cfg.get("n_unseen_bodies", prof.n_unseen_bodies))
+    own = [b for b in ck["bodies"].numpy()]
+    train_b = robot_bodies(task, "train", n_train) if finetune else own
+    unseen_b = own if finetune else robot_bodies(task, "unseen", n_unseen)
+    out = policy_path(results_dir, prof.name, task, method, seed, finetune)
+    save_checkpoint(out, from_checkpoint(ck, train_b, unseen_b, exported_from=name))
+    print(f"exported {src.name} ({want['kind']} iteration {int(ck['iteration'])}) -> {out} "
+          f"({out.stat().st_size / 1e6:.2f} MB)")
+    return out
+
+
+def _export_if_missing(results_dir: str | Path, checkpoint_dir: str | Path, prof: Profile, task: str, method: str,
+                       seed: int, finetune: bool) -> None:
+    """A complete run found again (``--resume``): export its policy if the file is not there yet."""
+    if not policy_path(results_dir, prof.name, task, method, seed, finetune).exists():
+        export_policy(task, method, seed, prof.name, finetune=finetune, results_dir=results_dir,
+                      checkpoint_dir=checkpoint_dir)
 
 
 # ----------------------------------------------------------------------------- attention
@@ -695,10 +742,18 @@ def _pos_int(text: str) -> int:
 
 
 def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
-    """Options of ``train`` / ``transfer`` / ``attention`` / ``sweep``."""
+    """Options of ``train`` / ``transfer`` / ``attention`` / ``sweep`` / ``export``."""
     parser.add_argument("--profile", default="cpu", choices=list(PROFILES), help="protocol profile (default cpu)")
     parser.add_argument("--results-dir", default="results", help="results root (default results/)")
     parser.add_argument("--checkpoint-dir", default="checkpoints", help="checkpoint root (default checkpoints/)")
+    if command == "export":
+        parser.add_argument("--task", required=True, choices=list(hmlib.TASKS))
+        parser.add_argument("--method", required=True, choices=list(KNOWN_METHODS))
+        parser.add_argument("--seed", type=_nonneg_int, default=0, help="run seed (>= 0)")
+        parser.add_argument("--finetune", action="store_true", help="export the fine-tuned policy (transfer run)")
+        parser.add_argument("--source", default="latest", choices=["latest", "best"],
+                            help="checkpoint to export (default latest = final)")
+        return
     parser.add_argument("--threads", type=_pos_int, default=None,
                         help="torch/Taichi threads per run (default env HMLIB_THREADS or 2)")
     parser.add_argument("--arch", default="cpu", choices=["cpu", "cuda"], help="simulator backend")
@@ -740,6 +795,14 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
 def run(args: argparse.Namespace) -> int:
     """Dispatch a parsed command; ValueError -> message on stderr, exit 2."""
     cmd = getattr(args, "_command", None) or args.command
+    if cmd == "export":
+        try:
+            export_policy(args.task, args.method, args.seed, args.profile, finetune=args.finetune, source=args.source,
+                          results_dir=args.results_dir, checkpoint_dir=args.checkpoint_dir)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        return 0
     common = dict(profile=args.profile, results_dir=args.results_dir, checkpoint_dir=args.checkpoint_dir,
                   threads=args.threads, arch=args.arch, iterations=getattr(args, "iterations", None))
     try:

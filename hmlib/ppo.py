@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -481,6 +481,15 @@ def deterministic_action(model: nn.Module, nodes: torch.Tensor, globals_: torch.
     return model.act(nodes, globals_, graph, deterministic=True)[0]
 
 
+def sampled_action(model: nn.Module, nodes: torch.Tensor, globals_: torch.Tensor, graph: Any,
+                   generator: torch.Generator) -> torch.Tensor:
+    """Sampled action [B, 25]: mean + exp(log_std) * N(0, 1) noise drawn from ``generator`` (CPU),
+    0 off the actuators (the same rule as ``ActorCritic.act``, without the critic)."""
+    mu = deterministic_action(model, nodes, globals_, graph)
+    noise = torch.randn(mu.shape, generator=generator, dtype=mu.dtype).to(mu.device)
+    return (mu + model.log_std.exp() * noise) * graph.act_mask
+
+
 class Evaluator:
     """Deterministic evaluation of a policy on a fixed set of bodies.
 
@@ -489,6 +498,11 @@ class Evaluator:
     evaluations are repeatable; Catcher: ``{"catcher_offsets": [E, 2]}`` fixes the package offsets
     per episode index), mean actions, frozen observation statistics; the return is the
     sum of all (raw) rewards of the episode, capped at ``max_steps`` steps if given.
+    After each call ``episode_lengths`` [n_bodies, episodes] holds the steps each episode lasted.
+    ``evaluate(..., stochastic=True, generator=g)`` samples actions with the policy's fixed std
+    instead (noise from ``g``, default a Generator seeded with ``seed``); ``observer(t, live)`` is
+    called after the reset (t = 0) and after every step t (``live`` [E] bool: the env's state is
+    still that episode's; ended envs have been auto-reset), e.g. to record positions.
     """
 
     def __init__(self, env: Any, bodies: Sequence[np.ndarray], episodes: int = 1, seed: int = 12345,
@@ -502,30 +516,46 @@ class Evaluator:
         limit = int(getattr(env, "max_episode_steps", 10 ** 9))
         self.max_steps = limit if max_steps is None else min(int(max_steps), limit)
         self.reset_options = reset_options
+        self.episode_lengths = np.zeros((len(self.bodies), self.episodes), dtype=np.int64)
 
     @torch.no_grad()
-    def evaluate(self, model: nn.Module, obs_norm: ObsNormalizer,
-                 device: str | torch.device = "cpu") -> np.ndarray:
-        """Returns per-episode returns [n_bodies, episodes] (float64)."""
+    def evaluate(self, model: nn.Module, obs_norm: ObsNormalizer, device: str | torch.device = "cpu",
+                 stochastic: bool = False, generator: torch.Generator | None = None,
+                 observer: Callable[[int, np.ndarray], None] | None = None) -> np.ndarray:
+        """Returns per-episode returns [n_bodies, episodes] (float64); see the class docstring."""
         device = torch.device(device)
         model.eval()
+        if stochastic and generator is None:
+            generator = torch.Generator().manual_seed(self.seed)
         graph = _to_device(model.graphs(self.bodies), device)[torch.as_tensor(self.body_index, device=device)]
         obs = self.env.reset(seed=self.seed, **(self.reset_options or {}))
         E = self.env.num_envs
         ret = np.zeros(E)
+        steps = np.zeros(E, dtype=np.int64)
         active = np.ones(E, dtype=bool)
-        for _ in range(self.max_steps):
+        if observer is not None:
+            observer(0, active.copy())
+        for t in range(self.max_steps):
             n, g = obs_norm.normalize(obs.nodes, obs.globals, self.cell_mask)
-            action = deterministic_action(model, n.to(device), g.to(device), graph)
+            if stochastic:
+                action = sampled_action(model, n.to(device), g.to(device), graph, generator)
+            else:
+                action = deterministic_action(model, n.to(device), g.to(device), graph)
             obs, reward, terminated, truncated, _info = self.env.step(action.cpu().numpy().astype(np.float64))
             ret += np.where(active, np.asarray(reward, dtype=np.float64), 0.0)
+            steps += active
             active &= ~(np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool))
+            if observer is not None:
+                observer(t + 1, active.copy())
             if not active.any():
                 break
         out = np.zeros((len(self.bodies), self.episodes))
+        lengths = np.zeros((len(self.bodies), self.episodes), dtype=np.int64)
         count = np.zeros(len(self.bodies), dtype=np.int64)
         for e in range(E):
             b = self.body_index[e]
             out[b, count[b]] = ret[e]
+            lengths[b, count[b]] = steps[e]
             count[b] += 1
+        self.episode_lengths = lengths
         return out

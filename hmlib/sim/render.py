@@ -261,16 +261,71 @@ def render_frames(scene: Any, positions: np.ndarray, *, view: tuple[float, float
     return frames
 
 
-def save_gif(frames: Sequence[np.ndarray], path: str | Path, fps: float = 25.0, loop: int = 0) -> Path:
-    """Write ``frames`` (RGB uint8 [h, w, 3]) as an animated GIF; returns the path."""
-    import imageio.v2 as imageio
+def save_gif(frames: Sequence[np.ndarray], path: str | Path, fps: float = 25.0, loop: int = 0,
+             colors: int | None = None) -> Path:
+    """Write ``frames`` (RGB uint8 [h, w, 3]) as an animated GIF; returns the path.
 
+    ``colors``: quantise every frame to one shared palette of that many colours (no dithering,
+    drawn from a sample of the frames) to keep the file small; None: imageio's per-frame palette."""
     if not len(frames):
         raise ValueError("no frames to save")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    imageio.mimsave(path, [np.asarray(f) for f in frames], duration=1000.0 / fps, loop=loop)
+    if colors is None:
+        import imageio.v2 as imageio
+
+        imageio.mimsave(path, [np.asarray(f) for f in frames], duration=1000.0 / fps, loop=loop)
+        return path
+    from PIL import Image
+
+    if not 2 <= int(colors) <= 256:
+        raise ValueError(f"colors must be in 2..256, got {colors}")
+    sample = np.concatenate([np.asarray(f) for f in frames[:: max(1, len(frames) // 8)]], axis=0)
+    palette = Image.fromarray(sample).quantize(colors=int(colors), method=Image.Quantize.MEDIANCUT,
+                                               dither=Image.Dither.NONE)
+    images = [Image.fromarray(np.asarray(f)).quantize(palette=palette, dither=Image.Dither.NONE) for f in frames]
+    tmp = path.with_name(f".{path.name}.tmp")
+    images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(round(1000.0 / fps)),
+                   loop=loop, optimize=False)
+    tmp.replace(path)
     return path
+
+
+def hstack_frames(panels: Sequence[Sequence[np.ndarray]], gap: int = 3) -> list[np.ndarray]:
+    """Side-by-side frames: ``panels`` = one frame list per panel (RGB [h, w, 3], same h) ->
+    one list of [h, sum(w) + gaps, 3]; shorter panels repeat their last frame."""
+    if not panels or any(len(p) == 0 for p in panels):
+        raise ValueError("every panel needs at least one frame")
+    n = max(len(p) for p in panels)
+    h = panels[0][0].shape[0]
+    if any(p[0].shape[0] != h for p in panels):
+        raise ValueError("panels must have the same frame height")
+    sep = np.full((h, gap, 3), 255, dtype=np.uint8)
+    out = []
+    for t in range(n):
+        row: list[np.ndarray] = []
+        for j, p in enumerate(panels):
+            if j:
+                row.append(sep)
+            row.append(np.asarray(p[min(t, len(p) - 1)], dtype=np.uint8))
+        out.append(np.concatenate(row, axis=1))
+    return out
+
+
+def rollout_frames(task: str, body: np.ndarray, robot_pos: np.ndarray, package_pos: np.ndarray | None = None,
+                   *, every: int = 1, titles: Sequence[str] | None = None, size: tuple[float, float] = (3.0, 2.0),
+                   dpi: int = 80) -> list[np.ndarray]:
+    """Frames of one body's recorded rollout: robot_pos [T, 2, n] (Evogym layout, as
+    ``VecEnv.object_positions``), package_pos [T, 2, m] or None (then the package is hidden);
+    ``titles`` one per step. Builds the numpy scene (no Taichi) and calls :func:`render_frames`."""
+    from hmlib.sim.build import build_scene
+
+    scene = build_scene(task, np.asarray(body))
+    hide = ("package",) if package_pos is None and _object_index(scene, "package") is not None else ()
+    pos = scene_positions(scene, np.asarray(robot_pos), package_pos)
+    if pos.ndim == 2:
+        pos = pos[None]
+    return render_frames(scene, pos, every=every, titles=titles, size=size, dpi=dpi, hide=hide)
 
 
 def has_ffmpeg() -> bool:

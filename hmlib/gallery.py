@@ -1,0 +1,185 @@
+"""The gallery: every exported policy moving on two training and two unseen bodies, as a small GIF.
+
+``figures/gallery/<task>_<method>_seed<S>[-finetune]_<profile>.gif`` (+ ``.mp4`` where
+imageio-ffmpeg is installed) per policy file under ``results/policies/`` (:mod:`hmlib.policies`):
+the four bodies side by side, each panel titled with its split, index and episode return
+(deterministic evaluation, the project's protocol, first episode). Made from the policy files
+alone, no training: ``python -m hmlib gallery`` and the gallery cells of notebooks 01 and 02
+(:func:`for_notebook`, :func:`show`) call :func:`make_gallery`, which skips a GIF newer than its policy.
+Each GIF is kept under :data:`MAX_GIF_BYTES` (frame stride doubled until it fits; 32 colours).
+"""
+from __future__ import annotations
+
+import argparse
+import base64
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+import hmlib
+from hmlib.results import policy_path
+
+GALLERY_DIR = "gallery"
+MAX_GIF_BYTES = 1_500_000
+PANEL_SIZE = (2.8, 1.9)   # inches per body panel
+PANEL_DPI = 64
+
+
+def gallery_name(task: str, method: str, seed: int, profile: str, finetune: bool = False) -> str:
+    """File stem of a policy's gallery GIF: ``<task>_<method>_seed<S>[-finetune]_<profile>``."""
+    return f"{task}_{method}_seed{int(seed)}{'-finetune' if finetune else ''}_{profile}"
+
+
+def find_policies(results_dir: str | Path, profile: str, tasks: Sequence[str] | None = None,
+                  methods: Sequence[str] | None = None, seeds: Sequence[int] | None = None,
+                  finetune: bool | None = None) -> list[tuple[str, str, int, bool, Path]]:
+    """Exported policies under ``<results_dir>/policies/<profile>/``: (task, method, seed, finetune,
+    path), in task order then method then seed; None filters = all found."""
+    root = Path(results_dir) / "policies" / profile
+    out = []
+    for task in (tasks or hmlib.TASKS):
+        tdir = root / task
+        if not tdir.is_dir():
+            continue
+        for mdir in sorted(p for p in tdir.iterdir() if p.is_dir()):
+            if methods is not None and mdir.name not in methods:
+                continue
+            for f in sorted(mdir.glob("seed*.pt")):
+                stem = f.stem[4:]
+                ft = stem.endswith("-finetune")
+                try:
+                    seed = int(stem[: -len("-finetune")] if ft else stem)
+                except ValueError:
+                    continue
+                if (seeds is not None and seed not in seeds) or (finetune is not None and ft != finetune):
+                    continue
+                if f == policy_path(results_dir, profile, task, mdir.name, seed, ft):
+                    out.append((task, mdir.name, seed, ft, f))
+    return out
+
+
+def gallery_gif(policy: Any, path: str | Path, n_train: int = 2, n_unseen: int = 2, every: int = 5,
+                fps: float = 20.0, max_steps: int | None = None, colors: int = 32, mp4: bool = True,
+                max_bytes: int = MAX_GIF_BYTES, threads: int | None = None) -> list[Path]:
+    """One GIF of ``policy`` (a :class:`hmlib.policies.Policy`) on its first ``n_train`` training and
+    ``n_unseen`` unseen bodies side by side, titles with each body's return; returns the written
+    paths (GIF, then MP4 when imageio-ffmpeg is installed and ``mp4``)."""
+    from hmlib.policies import rollout
+    from hmlib.sim.render import has_ffmpeg, hstack_frames, rollout_frames, save_gif, save_mp4
+
+    chosen = [("train", i, b) for i, b in enumerate(policy.bodies("train")[:n_train])] + \
+             [("unseen", i, b) for i, b in enumerate(policy.bodies("unseen")[:n_unseen])]
+    if not chosen:
+        raise ValueError("no bodies to show")
+    r = rollout(policy, policy.task, [b for _, _, b in chosen], episodes=1, max_steps=max_steps, record=True,
+                threads=threads)
+    path = Path(path)
+    every = max(1, int(every))
+    while True:
+        panels = []
+        for j, (split, i, body) in enumerate(chosen):
+            T = len(r.robot_pos[j])
+            titles = [f"{split} {i}: return {r.returns[j, 0]:.2f}   step {t}" for t in range(T)]
+            panels.append(rollout_frames(policy.task, body, r.robot_pos[j], r.package_pos[j], every=every,
+                                         titles=titles, size=PANEL_SIZE, dpi=PANEL_DPI))
+        frames = hstack_frames(panels)
+        save_gif(frames, path, fps=fps, colors=colors)
+        if path.stat().st_size <= max_bytes or len(frames) <= 2:
+            break
+        every *= 2
+    out = [path]
+    if mp4 and has_ffmpeg():
+        p = save_mp4(frames, path.with_suffix(".mp4"), fps=fps)
+        if p is not None:
+            out.append(p)
+    return out
+
+
+def make_gallery(results_dir: str | Path = "results", figures_dir: str | Path = "figures", profile: str = "cpu",
+                 tasks: Sequence[str] | None = None, methods: Sequence[str] | None = None,
+                 seeds: Sequence[int] | None = None, finetune: bool | None = None, force: bool = False,
+                 max_steps: int | None = None, threads: int | None = None, quiet: bool = False) -> list[Path]:
+    """GIFs of the exported policies found (see :func:`find_policies`) in ``<figures_dir>/gallery/``;
+    a GIF newer than its policy file is kept unless ``force``. Returns the GIF paths, in order."""
+    from hmlib.policies import load
+
+    out = []
+    for task, method, seed, ft, src in find_policies(results_dir, profile, tasks, methods, seeds, finetune):
+        gif = Path(figures_dir) / GALLERY_DIR / f"{gallery_name(task, method, seed, profile, ft)}.gif"
+        if not force and gif.is_file() and gif.stat().st_mtime >= src.stat().st_mtime:
+            out.append(gif)
+            continue
+        policy = load(src, method=method, task=task)
+        gallery_gif(policy, gif, max_steps=max_steps, threads=threads)
+        if not quiet:
+            print(f"gallery: {gif} ({gif.stat().st_size / 1e6:.2f} MB) from {src}")
+        out.append(gif)
+    return out
+
+
+def for_notebook(params: Any, finetune: bool, max_steps: int | None = None) -> list[Path]:
+    """The gallery of the runs a notebook plots (``params``: :class:`hmlib.results.Params`): made or
+    updated under ``params.figures_dir/gallery``; prints a note when there is no exported policy."""
+    gifs = make_gallery(params.results_dir, params.figures_dir, params.profile, params.tasks, params.methods,
+                        params.seeds, finetune=finetune, max_steps=max_steps)
+    if not gifs:
+        kind = "fine-tuned" if finetune else "trained"
+        print(f"no exported {kind} policies of profile {params.profile} in {params.results_dir}/policies "
+              f"(runs export them when they finish; `python -m hmlib export` makes one from a checkpoint)")
+    return gifs
+
+
+def html(paths: Sequence[str | Path], width: int | None = None) -> str:
+    """HTML with every GIF embedded (base64), each under its name: motion in the notebook and its HTML."""
+    parts = []
+    for p in paths:
+        p = Path(p)
+        data = base64.b64encode(p.read_bytes()).decode("ascii")
+        style = f' width="{int(width)}"' if width else ""
+        parts.append(f'<figure style="margin:0 0 1em 0"><img src="data:image/gif;base64,{data}"{style} '
+                     f'alt="{p.stem}"/><figcaption><code>{p.stem}</code></figcaption></figure>')
+    return "\n".join(parts)
+
+
+def show(paths: Sequence[str | Path], width: int | None = None) -> Any:
+    """An ``IPython.display.HTML`` of :func:`html` (None when there is nothing to show)."""
+    if not paths:
+        return None
+    from IPython.display import HTML
+
+    return HTML(html(paths, width))
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
+    """Options of ``gallery``."""
+    from hmlib.config import PROFILES
+
+    parser.add_argument("--profile", default="cpu", choices=list(PROFILES), help="policies of this profile")
+    parser.add_argument("--results-dir", default="results", help="results root holding policies/ (default results/)")
+    parser.add_argument("--figures-dir", default="figures", help="GIFs go to FIGURES_DIR/gallery (default figures/)")
+    parser.add_argument("--tasks", nargs="+", default=None, choices=list(hmlib.TASKS))
+    parser.add_argument("--methods", nargs="+", default=None)
+    parser.add_argument("--seeds", nargs="+", type=int, default=None)
+    parser.add_argument("--finetune", choices=["yes", "no", "both"], default="both",
+                        help="fine-tuned policies, trained ones, or both (default)")
+    parser.add_argument("--force", action="store_true", help="remake GIFs that are newer than their policy")
+    parser.add_argument("--max-steps", type=int, default=None, help="cap on episode length (default: the task's)")
+    parser.add_argument("--threads", type=int, default=None, help="simulator threads")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``python -m hmlib gallery``; ValueError -> message on stderr, exit 2."""
+    ft = {"yes": True, "no": False, "both": None}[args.finetune]
+    try:
+        gifs = make_gallery(args.results_dir, args.figures_dir, args.profile, args.tasks, args.methods, args.seeds,
+                            finetune=ft, force=args.force, max_steps=args.max_steps, threads=args.threads)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"gallery: {len(gifs)} GIF(s) in {Path(args.figures_dir) / GALLERY_DIR}")
+    return 0
