@@ -142,3 +142,34 @@ def test_failing_notebook_gives_exit_status_1(tmp_path, capsys):
     assert rc == 1 and "01_training_curves FAILED" in out and "unknown task 'Nope-v0'" in out
     assert (tmp_path / "e" / "01_training_curves.ipynb").is_file()  # partly executed, readable
     assert json.loads((tmp_path / "e" / "01_training_curves.ipynb").read_text())["cells"]
+
+
+def test_gallery_cells_embed_the_exported_policies(tmp_path):
+    """01 and 02 make the gallery GIFs from results/policies (no training) and embed them, so the
+    executed notebook and its HTML show the robots moving; without policies they say so."""
+    import shutil
+
+    from _policy_files import fake_policy
+
+    res = tmp_path / "results"
+    shutil.copytree(FIX, res)
+    fake_policy(res, "Walker-v0", "hm-d", finetune=False)
+    fake_policy(res, "Walker-v0", "hm-d", finetune=True)
+    params = dict(SMOKE, tasks=["Walker-v0"], results_dir=str(res), figures_dir=str(tmp_path / "fig"),
+                  gallery_max_steps=10)
+    for name, gif in (("01_training_curves", "Walker-v0_hm-d_seed0_smoke.gif"),
+                      ("02_transfer", "Walker-v0_hm-d_seed0-finetune_smoke.gif")):
+        out = N.execute(ROOT / "notebooks" / f"{name}.ipynb", params, tmp_path / "exec", html=True)
+        assert (tmp_path / "fig" / "gallery" / gif).stat().st_size > 1000
+        nb = nbformat.read(out, as_version=4)
+        html_out = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
+                    if "text/html" in o.get("data", {})]
+        embedded = [o for o in html_out if "data:image/gif;base64," in o["data"]["text/html"]]
+        assert len(embedded) == 1 and gif[:-4] in embedded[0]["data"]["text/html"]
+        assert out.with_suffix(".html").read_text().count("data:image/gif;base64,") == 1
+    # without exported policies (the fixture results): a note, no image
+    params = dict(params, results_dir=str(FIX))
+    out = N.execute(ROOT / "notebooks" / "01_training_curves.ipynb", params, tmp_path / "exec2", html=False)
+    text = "".join(o.get("text", "") for c in nbformat.read(out, as_version=4).cells if c.cell_type == "code"
+                   for o in c.get("outputs", []))
+    assert "no exported trained policies of profile smoke" in text

@@ -1,0 +1,323 @@
+"""Exported policies (hmlib.policies), `export` / `evaluate` / `gallery` commands, the gallery GIFs.
+
+One smoke run (train + transfer, Walker-v0 / hm-d) per module exports the policies the tests use;
+the per-method and per-task checks use untrained models (tests/_policy_files.py), no training.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from _policy_files import fake_checkpoint, fake_policy
+from hmlib import experiments as ex
+from hmlib import gallery as G
+from hmlib import policies as P
+from hmlib.cli import main
+from hmlib.config import get_profile
+from hmlib.models import METHODS, build
+from hmlib.ppo import ObsNormalizer
+
+SMOKE = get_profile("smoke")
+ROBOTS = Path(P.__file__).parent / "data" / "robots"
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A finished smoke train + transfer run: its results dir (with policies/) and checkpoint dir."""
+    tmp = tmp_path_factory.mktemp("policy_run")
+    kw = dict(profile="smoke", results_dir=tmp / "results", checkpoint_dir=tmp / "ck", threads=1, progress=False)
+    ex.train("Walker-v0", "hm-d", 0, **kw)
+    ex.transfer("Walker-v0", "hm-d", 0, **kw)
+    return tmp
+
+
+def _paths(tmp: Path) -> tuple[Path, Path]:
+    return (ex.policy_path(tmp / "results", "smoke", "Walker-v0", "hm-d", 0),
+            ex.policy_path(tmp / "results", "smoke", "Walker-v0", "hm-d", 0, finetune=True))
+
+
+def _rounded_model(ck: dict, method: str, global_dim: int):
+    """The run's model with its actor weights rounded to bf16 exactly as the export stores them."""
+    model = build(method, global_dim, **ck["config"]["model_overrides"])
+    model.load_state_dict(ck["trainer"]["model"])
+    with torch.no_grad():
+        for p in model.actor.parameters():
+            p.copy_(p.to(torch.bfloat16).float())
+    model.eval()
+    norm = ObsNormalizer(global_dim)
+    norm.load_state_dict(ck["trainer"]["obs_norm"])
+    return model, norm
+
+
+def _random_obs(bodies, global_dim, seed=0):
+    rng = np.random.default_rng(seed)
+    nodes = rng.normal(0.0, 0.2, (len(bodies), 25, 8)) * (np.stack(bodies).reshape(-1, 25, 1) != 0)
+    return nodes, rng.normal(0.0, 1.0, (len(bodies), global_dim))
+
+
+# ----------------------------------------------------------------------------- export
+
+
+def test_every_finished_run_exports_its_policy(run):
+    train_pol, ft_pol = _paths(run)
+    assert train_pol == run / "results" / "policies" / "smoke" / "Walker-v0" / "hm-d" / "seed0.pt"
+    for path, phase, iters, own in ((train_pol, "train", SMOKE.iterations, "train_bodies"),
+                                    (ft_pol, "finetune", SMOKE.finetune_iterations, "unseen_bodies")):
+        assert 1e5 < path.stat().st_size < 4e6
+        d = torch.load(path, weights_only=True)
+        assert d["kind"] == "hmlib-policy" and d["format"] == P.FORMAT and d["phase"] == phase
+        assert (d["task"], d["method"], d["seed"], d["profile"]) == ("Walker-v0", "hm-d", 0, "smoke")
+        assert d["iteration"] == iters and d["global_dim"] == 2 and d["env_steps"] > 0
+        assert d["identity"]["config"] == SMOKE.to_dict() and "bodies" not in d["identity"]
+        assert all(v.dtype == torch.bfloat16 for v in d["actor"].values() if v.is_floating_point())
+        assert not any(k.startswith("critic") for k in d["actor"]) and "trainer" not in d
+        assert d["obs_norm"]["nodes"]["mean"].dtype == torch.float64
+        assert d["train_bodies"].shape == (SMOKE.n_train_bodies, 5, 5)
+        assert d["unseen_bodies"].shape == (SMOKE.n_unseen_bodies, 5, 5)
+        want = ex.robot_bodies("Walker-v0", own.split("_")[0], len(d[own]))
+        assert np.array_equal(d[own].numpy(), np.stack(want))
+    assert torch.load(ft_pol, weights_only=True)["identity"]["source"] == "latest"
+
+
+def test_round_trip_gives_the_runs_mean_actions(run):
+    """Loaded actor == the run's actor with its weights rounded to bf16 (exactly: the same float32
+    weights, the same computation); against the unrounded actor within bf16's rounding."""
+    ck = ex.load_checkpoint(ex.checkpoint_path(run / "ck", "smoke", "Walker-v0", "hm-d", 0) / "latest.pt")
+    pol = P.load(_paths(run)[0])
+    rounded, norm = _rounded_model(ck, "hm-d", 2)
+    bodies = pol.bodies("train")
+    nodes, glob = _random_obs(bodies, 2)
+    from hmlib.ppo import cell_masks
+
+    n, g = norm.normalize(nodes, glob, cell_masks(bodies))
+    want = rounded.mean_action(n, g, rounded.graphs(bodies)).detach().numpy()
+    got = pol.act(nodes, glob, bodies)
+    assert np.array_equal(got, want.astype(np.float64))
+    exact = build("hm-d", 2)
+    exact.load_state_dict(ck["trainer"]["model"])
+    full = exact.mean_action(n, g, exact.graphs(bodies)).detach().numpy()
+    assert np.abs(got - full).max() < 0.02 * max(1.0, np.abs(full).max())
+    assert not np.array_equal(got, full)  # the weights really are stored in bf16
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_method_round_trips(tmp_path, method):
+    ck, _ = fake_checkpoint("Pusher-v0", method)
+    path = fake_policy(tmp_path, "Pusher-v0", method)
+    pol = P.load(path, method=method, task="Pusher-v0", global_dim=6)
+    assert pol.method == method and pol.iteration == 3 and pol.env_steps == 123
+    rounded, _ = _rounded_model(ck, method, 6)
+    bodies = pol.bodies("unseen")
+    nodes, glob = _random_obs(bodies, 6, seed=1)
+    n, g = pol.obs_norm.normalize(nodes, glob, np.stack(bodies).reshape(-1, 25) != 0)
+    want = rounded.mean_action(n, g, rounded.graphs(bodies)).detach().numpy()
+    assert np.array_equal(pol.act(nodes, glob, bodies), want.astype(np.float64))
+    assert path.stat().st_size < 4e6
+
+
+def test_loading_leaves_the_global_rng_alone(run):
+    torch.manual_seed(5)
+    a = torch.rand(3)
+    torch.manual_seed(5)
+    P.load(_paths(run)[0])
+    assert torch.equal(torch.rand(3), a)
+
+
+# ----------------------------------------------------------------------------- refusals
+
+
+def test_mismatched_newer_and_corrupt_files_are_refused(run, tmp_path):
+    path = _paths(run)[0]
+    with pytest.raises(ValueError, match="method differs.*'hm-d', 'hm-n' was asked"):
+        P.load(path, method="hm-n")
+    with pytest.raises(ValueError, match="task differs.*'Walker-v0', 'Pusher-v0'"):
+        P.load(path, task="Pusher-v0")
+    with pytest.raises(ValueError, match="global_dim differs.*2, 6"):
+        P.load(path, global_dim=6)
+    d = torch.load(path, weights_only=True)
+    newer = tmp_path / "newer.pt"
+    torch.save(dict(d, format=P.FORMAT + 1, version="9.9"), newer)
+    with pytest.raises(ValueError, match=r"policy format 2 by hmlib 9\.9, newer"):
+        P.load(newer)
+    missing = tmp_path / "missing.pt"
+    torch.save({k: v for k, v in d.items() if k != "obs_norm"}, missing)
+    with pytest.raises(ValueError, match="corrupt policy file: missing field.*obs_norm"):
+        P.load(missing)
+    wrong = tmp_path / "wrong_weights.pt"
+    torch.save(dict(d, method="amorpheus"), wrong)
+    with pytest.raises(ValueError, match="do not fit a amorpheus actor"):
+        P.load(wrong)
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(path.read_bytes()[: 5000])
+    with pytest.raises(ValueError, match="cannot be read as a policy file"):
+        P.load(cut)
+    text = tmp_path / "text.pt"
+    text.write_text("not a policy")
+    with pytest.raises(ValueError, match="cannot be read as a policy file"):
+        P.load(text)
+    ckpt = ex.checkpoint_path(run / "ck", "smoke", "Walker-v0", "hm-d", 0) / "latest.pt"
+    with pytest.raises(ValueError, match="not an hmlib policy file .a run checkpoint"):
+        P.load(ckpt)
+    with pytest.raises(ValueError, match="no such policy file"):
+        P.load(tmp_path / "nope.pt")
+
+
+def test_evaluate_refuses_another_task(run):
+    with pytest.raises(ValueError, match="trained on Walker-v0, not UpStepper-v0"):
+        P.evaluate(P.load(_paths(run)[0]), "UpStepper-v0", "train")
+
+
+# ----------------------------------------------------------------------------- evaluate
+
+
+def test_evaluate_is_the_runs_evaluation(run):
+    """Deterministic: the project's Evaluator on the bf16-rounded run model, number for number."""
+    ck = ex.load_checkpoint(ex.checkpoint_path(run / "ck", "smoke", "Walker-v0", "hm-d", 0) / "latest.pt")
+    pol = P.load(_paths(run)[0])
+    df = P.evaluate(pol, "Walker-v0", "train", max_steps=SMOKE.eval_max_steps)
+    assert list(df.columns[:6]) == ["body", "grid", "return", "return_std", "episode_length", "episodes"]
+    rounded, norm = _rounded_model(ck, "hm-d", 2)
+    ev = ex._make_evaluator("Walker-v0", pol.bodies("train"), SMOKE, 1, "cpu")
+    want = ev.evaluate(rounded, norm).mean(axis=1)
+    ev.env.close()
+    assert np.array_equal(df["return"].to_numpy(), want)
+    assert (df["episode_length"] == SMOKE.eval_max_steps).all()
+    assert df["grid"][0] == " ".join("".join(map(str, r)) for r in pol.bodies("train")[0])
+    # the CSV of the run holds the unrounded model's numbers: close, not equal
+    rows = pd.read_csv(run / "results" / "train" / "Walker-v0" / "hm-d" / "seed0.csv")
+    last = rows[rows.iteration == SMOKE.iterations].sort_values("body")["eval_return"].to_numpy()
+    assert np.allclose(df["return"].to_numpy(), last, atol=2e-3)
+
+
+def test_stochastic_evaluation_is_seeded(run):
+    pol = P.load(_paths(run)[0])
+    kw = dict(bodies="train", episodes=2, max_steps=15)
+    a = P.evaluate(pol, stochastic=True, seed=3, **kw)
+    b = P.evaluate(pol, stochastic=True, seed=3, **kw)
+    c = P.evaluate(pol, stochastic=True, seed=4, **kw)
+    d = P.evaluate(pol, stochastic=False, **kw)
+    assert np.array_equal(a["return"], b["return"])
+    assert not np.array_equal(a["return"], c["return"]) and not np.array_equal(a["return"], d["return"])
+    assert (a["return_std"] > 0).all() and (d["return_std"] == 0).all()  # sampled episodes differ
+
+
+def test_bodies_as_int_lists_strings_and_robot_set(run, tmp_path):
+    pol = P.load(_paths(run)[1])
+    bodies = pol.bodies("unseen")
+    as_ints = tmp_path / "ints.json"
+    as_ints.write_text(json.dumps([b.tolist() for b in bodies]))
+    as_str = tmp_path / "strings.json"
+    as_str.write_text(json.dumps([["".join(map(str, r)) for r in b] for b in bodies]))
+    a, b = P.read_bodies(as_ints), P.read_bodies(as_str)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b)) and len(a) == SMOKE.n_unseen_bodies
+    ra = P.evaluate(pol, "Walker-v0", a, max_steps=10)
+    assert np.array_equal(ra["return"], P.evaluate(pol, "Walker-v0", "unseen", max_steps=10)["return"])
+    rs = P.read_bodies(ROBOTS / "Walker-v0.json", "unseen")
+    assert len(rs) == 10 and np.array_equal(rs[0], bodies[0])
+    assert len(P.read_bodies(ROBOTS / "Walker-v0.json")) == 25
+
+
+@pytest.mark.parametrize("entry, problem", [
+    ([[3, 3, 0, 0, 0]] * 4, "must be 5x5"),
+    (["33000", "00000", "00000", "00000", "00033"], "disconnected"),
+    (["33000", "3300", "00000", "00000", "00000"], "5 rows of 5 digits"),
+    ([[1, 1, 0, 0, 0]] + [[0] * 5] * 4, "no actuator"),
+    ([[7, 3, 0, 0, 0]] + [[0] * 5] * 4, "unknown voxel type"),
+    ("33333", "5 lists of 5 ints or 5 strings"),
+])
+def test_bad_body_is_named_before_any_simulation(run, tmp_path, monkeypatch, capsys, entry, problem):
+    good = ["33333", "33333", "33033", "33033", "33033"]
+    f = tmp_path / "bodies.json"
+    f.write_text(json.dumps([good, entry]))
+    monkeypatch.setattr(P, "make_evaluator", lambda *a, **k: pytest.fail("simulated before checking"))
+    with pytest.raises(ValueError, match=f"body 1: .*{problem}"):
+        P.read_bodies(f)
+    rc = main(["evaluate", "--policy", str(_paths(run)[0]), "--bodies", str(f), "--csv", str(tmp_path / "o.csv")])
+    assert rc == 2 and "body 1:" in capsys.readouterr().err and not (tmp_path / "o.csv").exists()
+    bad = np.zeros((5, 5), dtype=int)
+    bad[0, 0] = 3
+    bad[4, 4] = 3
+    with pytest.raises(ValueError, match="body 1: body is disconnected"):
+        P.evaluate(P.load(_paths(run)[0]), None, [P.parse_bodies([good])[0], bad])
+
+
+def test_catcher_evaluation_uses_the_fixed_offsets_per_episode(tmp_path):
+    path = fake_policy(tmp_path, "Catcher-v0", "hm-d")
+    pol = P.load(path)
+    ck, _ = fake_checkpoint("Catcher-v0", "hm-d")
+    df = P.evaluate(pol, "Catcher-v0", "train", episodes=2, max_steps=8)
+    prof = dataclasses.replace(SMOKE, catcher_eval_episodes=2, eval_max_steps=8)
+    ev = ex._make_evaluator("Catcher-v0", pol.bodies("train"), prof, 1, "cpu")
+    off = ev.reset_options["catcher_offsets"]
+    rounded, norm = _rounded_model(ck, "hm-d", 7)
+    want = ev.evaluate(rounded, norm)
+    ev.env.close()
+    assert np.array_equal(df["return"].to_numpy(), want.mean(axis=1))
+    assert not np.array_equal(off[0], off[1])  # episode 0 and 1 of a body: different packages
+
+
+@pytest.mark.parametrize("task", ["UpStepper-v0", "Pusher-v0", "Carrier-v0"])
+def test_evaluate_runs_on_every_task(tmp_path, task):
+    pol = P.load(fake_policy(tmp_path, task, "amorpheus"))
+    df = P.evaluate(pol, task, "unseen", max_steps=3)
+    assert len(df) == SMOKE.n_unseen_bodies and np.isfinite(df["return"]).all()
+    assert (df["episode_length"] <= 3).all()
+
+
+def test_cli_export_and_evaluate(run, tmp_path, capsys):
+    res = tmp_path / "results"
+    rc = main(["export", "--task", "Walker-v0", "--method", "hm-d", "--profile", "smoke", "--source", "best",
+               "--results-dir", str(res), "--checkpoint-dir", str(run / "ck")])
+    assert rc == 0
+    path = ex.policy_path(res, "smoke", "Walker-v0", "hm-d", 0)
+    assert torch.load(path, weights_only=True)["exported_from"] == "best"
+    rc = main(["export", "--task", "Walker-v0", "--method", "hm-n", "--profile", "smoke",
+               "--results-dir", str(res), "--checkpoint-dir", str(run / "ck")])
+    assert rc == 2 and "no checkpoint" in capsys.readouterr().err
+    out_csv = tmp_path / "eval.csv"
+    rc = main(["evaluate", "--task", "Walker-v0", "--method", "hm-d", "--profile", "smoke", "--results-dir",
+               str(res), "--split", "unseen", "--max-steps", "10", "--csv", str(out_csv), "--stochastic",
+               "--episodes", "2", "--gif", str(tmp_path / "gifs")])
+    out = capsys.readouterr().out
+    assert rc == 0 and "mean return" in out and "sampled actions" in out
+    df = pd.read_csv(out_csv, dtype={"grid": str})
+    assert len(df) == SMOKE.n_unseen_bodies and set(df["episodes"]) == {2} and df["stochastic"].all()
+    assert sorted(p.name for p in (tmp_path / "gifs").iterdir()) == ["body0.gif", "body1.gif"]
+    rc = main(["evaluate", "--task", "Walker-v0", "--method", "hm-d", "--profile", "smoke",
+               "--results-dir", str(tmp_path / "none")])
+    assert rc == 2 and "no such policy file" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- gallery
+
+
+def test_gallery_gif_from_the_smoke_policies(run, tmp_path):
+    from PIL import Image
+
+    gifs = G.make_gallery(run / "results", tmp_path / "fig", "smoke", max_steps=40)
+    names = [g.name for g in gifs]
+    assert names == ["Walker-v0_hm-d_seed0-finetune_smoke.gif", "Walker-v0_hm-d_seed0_smoke.gif"]
+    for g in gifs:
+        assert g.parent == tmp_path / "fig" / "gallery"
+        assert 1000 < g.stat().st_size < G.MAX_GIF_BYTES
+        with Image.open(g) as im:
+            assert im.n_frames == 9  # steps 0..40, every 5th
+            assert im.size[0] > 3 * im.size[1]  # four panels side by side
+    mtime = gifs[0].stat().st_mtime_ns
+    assert G.make_gallery(run / "results", tmp_path / "fig", "smoke", finetune=True) == gifs[:1]
+    assert gifs[0].stat().st_mtime_ns == mtime  # newer than its policy: kept
+    page = G.html(gifs[:1])
+    assert page.count("data:image/gif;base64,") == 1
+
+
+def test_full_episode_gif_stays_small(run, tmp_path):
+    """A whole 500-step Walker episode (the gallery's default) stays under the size limit."""
+    pol = P.load(_paths(run)[0])
+    (gif,) = G.gallery_gif(pol, tmp_path / "g.gif", mp4=False)
+    assert gif.stat().st_size < G.MAX_GIF_BYTES
