@@ -12,6 +12,9 @@ Python API (the CLI commands ``train``, ``transfer``, ``attention``, ``sweep`` c
 - :func:`attention`: a deterministic rollout of a trained policy on one body; per step one layer's
   attention (heads averaged, edge types summed: [25, 25]) and its stable rank
   ``||A||_F^2 / ||A||_2^2``; CSV + NPZ under ``<results>/attention/<task>/<method>/``.
+- :func:`export_policy`: a run's policy file (``<results>/policies/<profile>/<task>/<method>/
+  seed<S>[-finetune].pt``, :mod:`hmlib.policies`) from its checkpoint; train and transfer call it
+  when they finish (and, with ``--resume``, for a complete run whose file is missing).
 - :func:`sweep`: every (task, method, seed) chain train -> transfer (-> attention for Pusher/HM),
   each command in its own subprocess with its thread counts set; complete stages are skipped,
   incomplete ones resumed.

@@ -438,6 +438,8 @@ def run(args: argparse.Namespace) -> int:
             path = policy_path(args.results_dir, args.profile, args.task, args.method, args.seed, args.finetune)
         if args.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+        if args.seed < 0:
+            raise ValueError(f"--seed must be >= 0, got {args.seed}")
         if args.bodies:
             bodies: Any = read_bodies(args.bodies, args.split)
         else:
