@@ -1,20 +1,27 @@
-"""Typed configuration of the PPO runs and the three profiles ``smoke`` / ``cpu`` / ``paper``.
+"""Typed configuration of the PPO runs and the profiles ``smoke`` / ``quick`` / ``cpu`` / ``paper``.
 
 ``PPOConfig`` holds every hyperparameter of :mod:`hmlib.ppo`; ``Profile`` adds the run-level
 protocol (how many bodies, iterations, evaluation interval, seeds, fine-tuning length).
-``get_profile(name)`` returns a fresh copy; unknown names raise ValueError.
+``get_profile(name)`` returns the profile; unknown names raise ValueError.
 
-The ``paper`` profile is the paper's protocol (design.md §6); ``cpu`` is sized by measurement
-(``python -m hmlib bench train``) so that the whole grid of 5 tasks x 4 methods x 1 seed, training
-plus transfer, fits in about 10 hours on a 2-core machine; ``smoke`` exists for CI (about a minute
-per run) and proves the plumbing only.
+The ``paper`` profile is the paper's protocol (design.md §6). ``cpu`` is the paper's protocol
+iteration for iteration (15 bodies x 16 envs x 128 steps, 4 epochs of minibatch 170, lr 1e-4,
+clip 0.1), truncated to 100 iterations, so that our curves lie on the paper's own x-axis.
+``quick`` is the former reduced cpu profile (2 envs per body, 2 epochs of 256, lr 3e-4, clip 0.2,
+70 iterations: about 1% of the paper's data per body; quick looks only). ``smoke`` exists for CI
+(about a minute per run) and proves the plumbing only.
+
+Ablations: :func:`profile_with_overrides` (CLI ``--set field=value``) returns a profile whose
+PPO fields are overridden and whose NAME says so, ``<base>+<field>=<value>[+...]`` (fields sorted),
+e.g. ``cpu+node_stats=body``; :func:`get_profile` accepts such names, so the name alone identifies
+the run (rows, checkpoint paths, notebooks) and ablations never mix with the real runs.
 """
 from __future__ import annotations
 
 import dataclasses
 import os
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Sequence
 
 
 @dataclass(frozen=True)
@@ -60,7 +67,11 @@ class PPOConfig:
     node_stats: str = "kind"
     """Node-feature statistics: "kind" = one mean/std per feature shared by all cells and bodies
     (the design's default); "cell" = one per (cell slot, feature), shared by bodies (closer to the
-    original's per-dimension normalisation, which removes each cell's static offset from the COM)."""
+    original's per-dimension normalisation, which removes each cell's static offset from the COM);
+    "body" = one per body and (cell slot, feature), global features per body too: the original's
+    one VecNormalize per robot. With "body", an unseen body's statistics are gathered from a
+    rollout of the FROZEN policy on it before zero-shot (no update, no weight change), and keep
+    updating during fine-tuning (see :func:`hmlib.ppo.gather_obs_stats`)."""
     obs_clip: float = 10.0
     """Normalised observations are clipped to +-obs_clip."""
     reward_clip: float = 10.0
@@ -72,6 +83,13 @@ class PPOConfig:
     step as terminal (the original treats truncation as terminal)."""
     target_kl: float | None = None
     """Stop the epoch loop early when the approximate KL exceeds this (None: never)."""
+    eval_stochastic: bool = True
+    """Also evaluate with sampled actions (the paper's protocol: fixed std 0.9, one episode per
+    body, seeded from the evaluation seed + iteration): results column ``eval_return_stochastic``
+    (False: that column is left empty, evaluation costs half)."""
+    eval_select: str = "deterministic"
+    """Which evaluation picks ``best.pt`` and is logged: "deterministic" (mean action, ours) or
+    "stochastic" (the paper's; needs eval_stochastic)."""
 
     def __post_init__(self) -> None:
         for name in ("n_envs", "n_steps", "n_epochs", "minibatch_size"):
@@ -81,6 +99,15 @@ class PPOConfig:
             raise ValueError(f"PPOConfig.lr must be > 0, got {self.lr}")
         if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
             raise ValueError("PPOConfig.gamma must be in (0, 1] and gae_lambda in [0, 1]")
+        if self.node_stats not in NODE_STATS:
+            raise ValueError(f"PPOConfig.node_stats must be one of {', '.join(NODE_STATS)}, got {self.node_stats!r}")
+        if self.eval_select not in ("deterministic", "stochastic"):
+            raise ValueError(f"PPOConfig.eval_select must be 'deterministic' or 'stochastic', got {self.eval_select!r}")
+        if self.eval_select == "stochastic" and not self.eval_stochastic:
+            raise ValueError("PPOConfig.eval_select='stochastic' needs eval_stochastic=True")
+
+
+NODE_STATS: tuple[str, ...] = ("kind", "cell", "body")
 
 
 @dataclass(frozen=True)
@@ -129,14 +156,21 @@ PAPER = Profile(
     finetune_iterations=500, seeds=(0, 1, 2, 3, 4), catcher_eval_episodes=4,
 )
 
-# Sized from `python -m hmlib bench train --profile cpu --threads 1` (Walker-v0, robot set; README
-# table). Seconds per iteration, 1 thread, near-idle 2-core machine (load < 1): hm-d 15.5,
-# metamorph 47.8 (one evaluation of the 15 bodies: 4.2 / 7.6 s); under load 3-5: amorpheus 18.6,
-# hm-n 23.7, hm-d 26.0, metamorph 57.7. One run (70 training + 35 fine-tuning iterations) =
-# 0.3-1.3 h single-threaded; the grid of 20 runs ~12 h of single-thread time, ~6-7 h with
-# `sweep --workers 2` (1 thread each: better than 1 worker x 2 threads on 2 cores).
+# The paper's iteration (PAPER's PPO config unchanged), truncated to 100 iterations: one of our
+# iterations is one of the paper's (15 bodies x 16 envs x 128 steps = 2048 env steps per body).
+# About 225 s per hm-d iteration on one thread of a 2-core x86-64 VM (issue 10; ~6 h per run).
 CPU = Profile(
     name="cpu",
+    ppo=PAPER.ppo,
+    n_train_bodies=15, n_unseen_bodies=10, iterations=100, eval_interval=10,
+    finetune_iterations=50, seeds=(0,), catcher_eval_episodes=2,
+)
+
+# The former reduced `cpu` profile (quick looks, not comparable per iteration with the paper):
+# sized from `python -m hmlib bench train --profile quick --threads 1` (Walker-v0; README table),
+# 15-50 s per iteration, one run (70 training + 35 fine-tuning iterations) = 0.3-1.3 h on one thread.
+QUICK = Profile(
+    name="quick",
     ppo=PPOConfig(n_envs=2, n_steps=128, n_epochs=2, minibatch_size=256, lr=3e-4, clip_coef=0.2),
     n_train_bodies=15, n_unseen_bodies=10, iterations=70, eval_interval=10,
     finetune_iterations=35, seeds=(0,), catcher_eval_episodes=2,
@@ -150,14 +184,102 @@ SMOKE = Profile(
     model_overrides={},
 )
 
-PROFILES: dict[str, Profile] = {p.name: p for p in (SMOKE, CPU, PAPER)}
+PROFILES: dict[str, Profile] = {p.name: p for p in (SMOKE, QUICK, CPU, PAPER)}
+#: profiles made to be read against the paper per iteration (the others are reduced)
+REDUCED_PROFILES: tuple[str, ...] = ("smoke", "quick")
+OVERRIDE_SEP = "+"
 
 
 def get_profile(name: str) -> Profile:
-    """The profile called ``name`` (ValueError listing the known ones otherwise)."""
-    if name not in PROFILES:
-        raise ValueError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}")
-    return PROFILES[name]
+    """The profile called ``name``: a base profile (``smoke``, ``quick``, ``cpu``, ``paper``) or a
+    base with PPO overrides, ``<base>+<field>=<value>[+...]`` (see :func:`profile_with_overrides`).
+    ValueError listing the known profiles (or the PPO fields) otherwise."""
+    if not isinstance(name, str):
+        raise ValueError(f"profile must be a name, got {name!r}")
+    base, *parts = name.split(OVERRIDE_SEP)
+    if base not in PROFILES:
+        raise ValueError(f"unknown profile {name!r}; known: {', '.join(PROFILES)} "
+                         f"(optionally with PPO overrides, e.g. cpu{OVERRIDE_SEP}node_stats=body)")
+    if not parts:
+        return PROFILES[base]
+    return profile_with_overrides(base, parse_overrides(parts))
+
+
+def base_profile_name(name: str) -> str:
+    """``cpu+node_stats=body`` -> ``cpu`` (the name before the first override)."""
+    return str(name).split(OVERRIDE_SEP)[0]
+
+
+def ppo_fields() -> dict[str, str]:
+    """PPOConfig field name -> its annotation (a string such as "int", "float | None")."""
+    return {f.name: str(f.type) for f in dataclasses.fields(PPOConfig)}
+
+
+def _parse_value(name: str, annotation: str, text: str) -> Any:
+    kinds = [k.strip() for k in annotation.split("|")]
+    if "None" in kinds and text.strip().lower() == "none":
+        return None
+    kind = next(k for k in kinds if k != "None")
+    t = text.strip()
+    try:
+        if kind == "bool":
+            low = t.lower()
+            if low in ("true", "1", "yes", "on"):
+                return True
+            if low in ("false", "0", "no", "off"):
+                return False
+            raise ValueError
+        if kind == "int":
+            return int(t)
+        if kind == "float":
+            return float(t)
+        if kind == "str":
+            if not t or OVERRIDE_SEP in t or "=" in t or "/" in t:
+                raise ValueError
+            return t
+    except ValueError:
+        raise ValueError(f"PPOConfig.{name} takes a {annotation} value, got {text!r}") from None
+    raise ValueError(f"PPOConfig.{name} ({annotation}) cannot be set from the command line")
+
+
+def parse_overrides(items: Sequence[str] | None) -> dict[str, Any]:
+    """``["node_stats=body", "lr=3e-4"]`` -> ``{"node_stats": "body", "lr": 0.0003}``, each value
+    parsed by the PPOConfig field's type (bool: true/false; ``float | None``: a number or None).
+    ValueError on a malformed item, an unknown field (the message lists the fields) or a bad value."""
+    fields = ppo_fields()
+    out: dict[str, Any] = {}
+    for item in items or ():
+        if not isinstance(item, str) or "=" not in item:
+            raise ValueError(f"override {item!r} must read field=value (e.g. node_stats=body)")
+        key, value = item.split("=", 1)
+        key = key.strip()
+        if key not in fields:
+            raise ValueError(f"unknown PPOConfig field {key!r} in override {item!r}; fields: {', '.join(fields)}")
+        out[key] = _parse_value(key, fields[key], value)
+    return out
+
+
+def _fmt(value: Any) -> str:
+    return "None" if value is None else str(value)
+
+
+def profile_with_overrides(profile: str | Profile, overrides: dict[str, Any] | None) -> Profile:
+    """``profile`` with PPOConfig fields replaced by ``overrides`` (already parsed values; see
+    :func:`parse_overrides`), named ``<base>+<field>=<value>...`` (fields sorted) so its rows and
+    checkpoints are kept apart. Overrides equal to the base's values are dropped (no suffix for them);
+    no overrides: the profile itself. The PPOConfig's own checks apply (ValueError)."""
+    prof = get_profile(profile) if isinstance(profile, str) else profile
+    base = PROFILES[base_profile_name(prof.name)]
+    merged = {k: getattr(prof.ppo, k) for k in ppo_fields() if getattr(prof.ppo, k) != getattr(base.ppo, k)}
+    fields = ppo_fields()
+    for k, v in (overrides or {}).items():
+        if k not in fields:
+            raise ValueError(f"unknown PPOConfig field {k!r}; fields: {', '.join(fields)}")
+        merged[k] = v
+    merged = {k: v for k, v in merged.items() if v != getattr(base.ppo, k)}
+    ppo = dataclasses.replace(base.ppo, **merged)
+    name = OVERRIDE_SEP.join([base.name] + [f"{k}={_fmt(merged[k])}" for k in sorted(merged)])
+    return dataclasses.replace(prof, name=name, ppo=ppo)
 
 
 def threads_from_env(default: int = 2) -> int:

@@ -3,11 +3,14 @@
 Python API (the CLI commands ``train``, ``transfer``, ``attention``, ``sweep`` call these):
 
 - :func:`train`: PPO on the task's training bodies; evaluation every ``eval_interval`` iterations
-  (and at iteration 0) on every training body; rows appended to
-  ``<results>/train/<task>/<method>/seed<S>.csv``; checkpoints ``latest.pt`` / ``best.pt`` under
-  ``<checkpoints>/<profile>/<task>/<method>/seed<S>/``.
+  (and at iteration 0) on every training body, deterministic (``eval_return``) and, unless
+  ``eval_stochastic`` is off, with sampled actions as the paper (``eval_return_stochastic``); rows
+  appended to ``<results>/train/<task>/<method>/seed<S>.csv``; checkpoints ``latest.pt`` /
+  ``best.pt`` under :func:`checkpoint_path` = ``<checkpoints>/<profile>/<robots>/<task>/<method>/seed<S>/``.
 - :func:`transfer`: the trained (final) policy evaluated zero-shot on the unseen bodies (iteration 0,
-  no update, frozen observation statistics), then fine-tuned on them (statistics still frozen);
+  no update, frozen observation statistics; with node_stats="body" the unseen bodies' own
+  statistics are first gathered from a rollout of the frozen policy), then fine-tuned on them
+  (shared statistics stay frozen; per-body ones keep updating, as the original's VecNormalize);
   rows to ``<results>/transfer/...``; checkpoints ``finetune_latest.pt`` / ``finetune_best.pt``.
 - :func:`attention`: a deterministic rollout of a trained policy on one body; per step one layer's
   attention (heads averaged, edge types summed: [25, 25]) and its stable rank
@@ -18,8 +21,11 @@ Python API (the CLI commands ``train``, ``transfer``, ``attention``, ``sweep`` c
 
 Results CSV columns: :data:`RESULT_COLUMNS` (one row per evaluation and body; ``eval_return`` is
 the mean over that body's evaluation episodes: 1, or ``catcher_eval_episodes`` on Catcher-v0).
-A CSV may hold rows of several profiles (filter on ``profile``); a run only ever rewrites its own
-profile's rows. Resuming drops this profile's rows past the checkpoint and continues, so a killed
+A CSV may hold rows of several profiles and robot sets (filter on ``profile`` and ``robots``); a
+run only ever rewrites the rows of its own (profile, robots). Every run records its robot set
+(``robots``: "paper" or "hmlib", the default resolved per task by
+:func:`hmlib.robots.resolve_robots`) and its profile name, which carries any PPO overrides
+(``cpu+node_stats=body``, see :func:`hmlib.config.profile_with_overrides`). Resuming drops this profile's rows past the checkpoint and continues, so a killed
 and resumed run ends with exactly the rows of an uninterrupted one (``wall_s`` aside).
 
 Determinism: the training envs are reset (with a seed derived from the run seed and the
@@ -47,12 +53,16 @@ import numpy as np
 
 import hmlib
 from hmlib.analysis import stable_rank  # noqa: F401  (re-exported: sr(A) = ||A||_F^2 / ||A||_2^2)
-from hmlib.config import PROFILES, Profile, get_profile, threads_from_env
+from hmlib.config import Profile, get_profile, parse_overrides, profile_with_overrides, threads_from_env
+from hmlib.robots import ROBOT_SETS, resolve_robots
 
-RESULT_COLUMNS: tuple[str, ...] = ("task", "method", "seed", "profile", "phase", "iteration", "env_steps",
-                                   "body", "split", "eval_return", "wall_s", "version")
-ATTENTION_COLUMNS: tuple[str, ...] = ("task", "method", "seed", "profile", "body", "step", "layer",
+RESULT_COLUMNS: tuple[str, ...] = ("task", "method", "seed", "profile", "robots", "phase", "iteration",
+                                   "env_steps", "body", "split", "eval_return", "eval_return_stochastic",
+                                   "wall_s", "version")
+ATTENTION_COLUMNS: tuple[str, ...] = ("task", "method", "seed", "profile", "robots", "body", "step", "layer",
                                       "stable_rank", "reward", "version")
+#: what rows written before a column existed read as (made with the generated set, no stochastic eval)
+LEGACY_DEFAULTS: dict[str, str] = {"robots": "hmlib", "eval_return_stochastic": ""}
 EXTRA_METHODS: tuple[str, ...] = ("hm-nd",)
 KNOWN_METHODS: tuple[str, ...] = tuple(hmlib.METHODS) + EXTRA_METHODS
 HM_METHODS: tuple[str, ...] = ("hm-d", "hm-n", "hm-nd")
@@ -74,14 +84,27 @@ def validate(task: str, method: str, seed: int, profile: str) -> Profile:
     return get_profile(profile)
 
 
+def run_profile(task: str, method: str, seed: int, profile: str, overrides: Any = None,
+                iterations: int | None = None) -> Profile:
+    """:func:`validate`, then the PPO ``overrides`` (``["field=value", ...]`` or a parsed dict;
+    the profile's name then carries them) and the ``iterations`` override."""
+    prof = validate(task, method, seed, profile)
+    if overrides:
+        prof = profile_with_overrides(prof, parse_overrides(overrides) if not isinstance(overrides, dict)
+                                      else overrides)
+    return _with_iterations(prof, iterations)
+
+
 def result_path(results_dir: str | Path, kind: str, task: str, method: str, seed: int, ext: str = "csv") -> Path:
     """``<results>/<kind>/<task>/<method>/seed<S>.<ext>`` (kind: train, transfer, attention)."""
     return Path(results_dir) / kind / task / method / f"seed{seed}.{ext}"
 
 
-def checkpoint_path(checkpoint_dir: str | Path, profile: str, task: str, method: str, seed: int) -> Path:
-    """``<checkpoints>/<profile>/<task>/<method>/seed<S>/``."""
-    return Path(checkpoint_dir) / profile / task / method / f"seed{seed}"
+def checkpoint_path(checkpoint_dir: str | Path, profile: str, task: str, method: str, seed: int,
+                    robots: str | None = None) -> Path:
+    """``<checkpoints>/<profile>/<robots>/<task>/<method>/seed<S>/`` (``robots`` None: the task's
+    default set). The one place that lays out checkpoints: robot sets and profiles never share one."""
+    return Path(checkpoint_dir) / profile / resolve_robots(task, robots) / task / method / f"seed{seed}"
 
 
 def _derived_seed(*parts: int) -> int:
@@ -118,11 +141,24 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 
 
 def read_rows(path: Path) -> list[dict[str, str]]:
-    """Rows of a results CSV (empty list if absent)."""
+    """Rows of a results CSV (empty list if absent); columns a row's file predates read as
+    :data:`LEGACY_DEFAULTS` (``robots`` "hmlib", ``eval_return_stochastic`` empty)."""
     if not path.exists():
         return []
     with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        for k, v in LEGACY_DEFAULTS.items():
+            if r.get(k) is None:
+                r[k] = v
+    return rows
+
+
+def _header(path: Path) -> list[str] | None:
+    if not path.exists() or path.stat().st_size == 0:
+        return None
+    with open(path, newline="") as f:
+        return next(csv.reader(f), None)
 
 
 def _rewrite_rows(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> None:
@@ -135,8 +171,13 @@ def _rewrite_rows(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[
 
 
 def _append_rows(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> None:
-    """Append and flush (fsync) rows; writes the header first if the file is new."""
+    """Append and flush (fsync) rows; writes the header first if the file is new. A file with an
+    older header (before ``robots`` / ``eval_return_stochastic``) is first rewritten with
+    ``columns``, its rows completed by :data:`LEGACY_DEFAULTS`."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    head = _header(path)
+    if head is not None and head != list(columns):
+        _rewrite_rows(path, read_rows(path), columns)
     new = not path.exists() or path.stat().st_size == 0
     with open(path, "a", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(columns), lineterminator="\n")
@@ -148,12 +189,14 @@ def _append_rows(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[s
         os.fsync(f.fileno())
 
 
-def _keep_rows(path: Path, profile: str, max_iteration: int) -> None:
-    """Drop this profile's rows with iteration > max_iteration (-1: all of them); keep others."""
+def _keep_rows(path: Path, profile: str, robots: str, max_iteration: int) -> None:
+    """Drop the rows of this (profile, robots) with iteration > max_iteration (-1: all of them);
+    keep every other row."""
     rows = read_rows(path)
     if not rows:
         return
-    kept = [r for r in rows if r["profile"] != profile or int(r["iteration"]) <= max_iteration]
+    kept = [r for r in rows if r["profile"] != profile or r["robots"] != robots
+            or int(r["iteration"]) <= max_iteration]
     if len(kept) != len(rows):
         _rewrite_rows(path, kept, RESULT_COLUMNS)
 
@@ -178,14 +221,16 @@ def _seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def robot_bodies(task: str, split: str, n: int) -> list[np.ndarray]:
-    """The first ``n`` bodies of the task's robot set, ``split`` = "train" or "unseen"."""
+def robot_bodies(task: str, split: str, n: int, robots: str | None = None) -> list[np.ndarray]:
+    """The first ``n`` bodies of the task's robot set ``robots`` ("paper" | "hmlib" | None = the
+    task's default), ``split`` = "train" or "unseen"."""
     from hmlib.robots import load_robot_set
 
-    rs = load_robot_set(task)
+    robots = resolve_robots(task, robots)
+    rs = load_robot_set(task, robots=robots)
     bodies = list(rs.train if split == "train" else rs.unseen)
     if n > len(bodies):
-        raise ValueError(f"profile wants {n} {split} bodies but the {task} robot set has {len(bodies)}")
+        raise ValueError(f"profile wants {n} {split} bodies but the {task} {robots} robot set has {len(bodies)}")
     return [np.asarray(b, dtype=np.int64) for b in bodies[:n]]
 
 
@@ -233,7 +278,7 @@ def _bodies_tensor(bodies: Sequence[np.ndarray]) -> Any:
 def _check_identity(ck: dict[str, Any], expect: dict[str, Any], path: Path) -> None:
     """Refuse a checkpoint of another task/method/seed/profile/config/body set (clear message)."""
     problems = []
-    for key in ("kind", "task", "method", "seed", "profile"):
+    for key in ("kind", "task", "method", "seed", "profile", "robots"):
         if ck.get(key) != expect[key]:
             problems.append(f"{key}: checkpoint has {ck.get(key)!r}, this run wants {expect[key]!r}")
     if ck.get("config") != expect["config"]:
@@ -244,7 +289,7 @@ def _check_identity(ck: dict[str, Any], expect: dict[str, Any], path: Path) -> N
     if "bodies" in expect:
         have, want = ck.get("bodies"), expect["bodies"]
         if have is None or tuple(have.shape) != tuple(want.shape) or not bool((have == want).all()):
-            problems.append("the body set differs from the checkpoint's (robot set changed?)")
+            problems.append("the body set differs from the checkpoint's (robot set file changed?)")
     if problems:
         raise ValueError(f"checkpoint {path} does not belong to this run: " + "; ".join(problems)
                          + ". Use another --checkpoint-dir or --overwrite to start over.")
@@ -313,13 +358,19 @@ def _ppo_loop(stage: _Stage, trainer: Any, evaluator: Any, ident: dict[str, Any]
         nonlocal best_mean
         returns = evaluator.evaluate(trainer.model, trainer.obs_norm, device)  # [NB, episodes]
         per_body = returns.mean(axis=1)
+        stoch = None
+        if profile.ppo.eval_stochastic:  # the paper's protocol; its own generator, not the training RNG
+            stoch = evaluator.evaluate(trainer.model, trainer.obs_norm, device, stochastic=True,
+                                       iteration=it).mean(axis=1)
         w = round(wall(), 3)
-        rows = [dict(task=ident["task"], method=ident["method"], seed=seed, profile=profile.name, phase=stage.phase,
-                     iteration=it, env_steps=trainer.env_steps, body=b, split=stage.split,
-                     eval_return=repr(float(per_body[b])), wall_s=w, version=hmlib.__version__)
+        rows = [dict(task=ident["task"], method=ident["method"], seed=seed, profile=profile.name,
+                     robots=ident["robots"], phase=stage.phase, iteration=it, env_steps=trainer.env_steps, body=b,
+                     split=stage.split, eval_return=repr(float(per_body[b])),
+                     eval_return_stochastic="" if stoch is None else repr(float(stoch[b])),
+                     wall_s=w, version=hmlib.__version__)
                 for b in range(len(per_body))]
         _append_rows(stage.csv_path, rows, RESULT_COLUMNS)
-        mean = float(per_body.mean())
+        mean = float((stoch if profile.ppo.eval_select == "stochastic" else per_body).mean())
         is_best = mean > best_mean
         best_mean = max(best_mean, mean)
         complete = it >= stage.iterations
@@ -332,8 +383,10 @@ def _ppo_loop(stage: _Stage, trainer: Any, evaluator: Any, ident: dict[str, Any]
                                          profile=profile.name, iteration=it, iterations=stage.iterations,
                                          complete=complete, eval_mean=mean, best_mean=best_mean, wall_s=wall()))
         bar.set_postfix(eval=f"{mean:.3f}", best=f"{best_mean:.3f}")
-        tqdm.write(f"[{stage.kind} {ident['task']} {ident['method']} seed{seed} {profile.name}] iteration {it}: "
-                   f"mean eval return {mean:.4f} (best {best_mean:.4f}), {wall():.0f} s")
+        extra = "" if stoch is None else f", stochastic {float(stoch.mean()):.4f}"
+        tqdm.write(f"[{stage.kind} {ident['task']} {ident['method']} seed{seed} {profile.name} {ident['robots']}] "
+                   f"iteration {it}: mean eval return {mean:.4f} ({profile.ppo.eval_select}; best {best_mean:.4f}"
+                   f"{extra}), {wall():.0f} s")
         if not complete:
             trainer.reset_envs(_derived_seed(seed, stage.seed_code, it))
 
@@ -366,14 +419,15 @@ def _prepare_stage(stage: _Stage, ident: dict[str, Any], profile: Profile, resum
                              "--resume to continue it or --overwrite to start over")
         state = load_checkpoint(stage.latest)
         _check_identity(state, ident, stage.latest)
-        _keep_rows(stage.csv_path, profile.name, int(state["iteration"]))
+        _keep_rows(stage.csv_path, profile.name, ident["robots"], int(state["iteration"]))
         return state
-    _keep_rows(stage.csv_path, profile.name, -1)
+    _keep_rows(stage.csv_path, profile.name, ident["robots"], -1)
     return None
 
 
-def _ident(kind: str, task: str, method: str, seed: int, profile: Profile, bodies: Sequence[np.ndarray]) -> dict:
-    return dict(kind=kind, task=task, method=method, seed=int(seed), profile=profile.name,
+def _ident(kind: str, task: str, method: str, seed: int, profile: Profile, bodies: Sequence[np.ndarray],
+           robots: str) -> dict:
+    return dict(kind=kind, task=task, method=method, seed=int(seed), profile=profile.name, robots=robots,
                 config=profile.to_dict(), bodies=_bodies_tensor(bodies))
 
 
@@ -389,26 +443,31 @@ def _with_iterations(prof: Profile, iterations: int | None) -> Profile:
 def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_dir: str | Path = "results",
           checkpoint_dir: str | Path = "checkpoints", resume: bool = False, overwrite: bool = False,
           threads: int | None = None, device: str = "cpu", arch: str = "cpu", progress: bool = True,
-          iterations: int | None = None) -> Path:
+          iterations: int | None = None, robots: str | None = None, overrides: Any = None) -> Path:
     """Train one (task, method, seed) run at ``profile``; returns the results CSV path.
 
-    ``iterations`` overrides the profile's training length (it becomes part of the run's config)."""
+    ``iterations`` overrides the profile's training length (it becomes part of the run's config).
+    ``robots``: "paper" | "hmlib" | None (the task's default: paper where it has one). ``overrides``:
+    PPOConfig fields (``["node_stats=body", "lr=3e-4"]`` or a dict); the profile name recorded in
+    rows and checkpoint paths then carries them (``cpu+lr=0.0003+node_stats=body``)."""
     from hmlib.ppo import PPOTrainer
 
-    prof = _with_iterations(validate(task, method, seed, profile), iterations)
+    prof = run_profile(task, method, seed, profile, overrides, iterations)
+    robots = resolve_robots(task, robots)
     n_threads = _setup_threads(threads, prof)
-    ck = checkpoint_path(checkpoint_dir, prof.name, task, method, seed)
+    ck = checkpoint_path(checkpoint_dir, prof.name, task, method, seed, robots)
     stage = _Stage("train", "train", "train", result_path(results_dir, "train", task, method, seed),
                    ck / "latest.pt", ck / "best.pt", ck / "train.json", prof.iterations, 1)
     st = read_status(stage.status)
     if resume and st and st.get("complete") and stage.latest.exists():
         _check_identity(load_checkpoint(stage.latest), _ident("train", task, method, seed, prof,
-                                                              robot_bodies(task, "train", prof.n_train_bodies)),
+                                                              robot_bodies(task, "train", prof.n_train_bodies,
+                                                                           robots), robots),
                         stage.latest)
-        print(f"train {task} {method} seed{seed} ({prof.name}) is complete: nothing to do")
+        print(f"train {task} {method} seed{seed} ({prof.name}, {robots} robots) is complete: nothing to do")
         return stage.csv_path
-    bodies = robot_bodies(task, "train", prof.n_train_bodies)
-    ident = _ident("train", task, method, seed, prof, bodies)
+    bodies = robot_bodies(task, "train", prof.n_train_bodies, robots)
+    ident = _ident("train", task, method, seed, prof, bodies, robots)
     state = _prepare_stage(stage, ident, prof, resume, overwrite)
     _seed_everything(seed)
     env = make_vecenv(task, bodies, prof.ppo.n_envs, seed, n_threads, arch)
@@ -433,19 +492,26 @@ def _close(*envs: Any) -> None:
 def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", results_dir: str | Path = "results",
              checkpoint_dir: str | Path = "checkpoints", resume: bool = False, overwrite: bool = False,
              source: str = "latest", threads: int | None = None, device: str = "cpu", arch: str = "cpu",
-             progress: bool = True, iterations: int | None = None) -> Path:
+             progress: bool = True, iterations: int | None = None, robots: str | None = None,
+             overrides: Any = None) -> Path:
     """Zero-shot + fine-tuning of a complete training run on the unseen bodies; returns the CSV path.
 
     ``source``: "latest" (the final weights, default) or "best" (best mean training evaluation).
     Observation statistics come from training and stay frozen; the optimiser and the reward scalers
-    start fresh. ``iterations``: the training run's override, if it had one."""
-    from hmlib.ppo import ObsNormalizer, PPOTrainer
+    start fresh. With ``node_stats="body"`` (statistics per body) the unseen bodies have none yet:
+    they are gathered from one rollout (``n_steps`` steps of every fine-tuning env) of the FROZEN
+    trained policy on them (:func:`hmlib.ppo.gather_obs_stats`: sampled actions, no update, no
+    weight change) before the zero-shot evaluation, and keep updating during fine-tuning, as the
+    original's one VecNormalize per robot; the shared statistics stay frozen. ``iterations``,
+    ``robots``, ``overrides``: those of the training run (see :func:`train`)."""
+    from hmlib.ppo import ObsNormalizer, PPOTrainer, gather_obs_stats
 
-    prof = _with_iterations(validate(task, method, seed, profile), iterations)
+    prof = run_profile(task, method, seed, profile, overrides, iterations)
+    robots = resolve_robots(task, robots)
     if source not in ("latest", "best"):
         raise ValueError(f"source must be 'latest' or 'best', got {source!r}")
     n_threads = _setup_threads(threads, prof)
-    ck = checkpoint_path(checkpoint_dir, prof.name, task, method, seed)
+    ck = checkpoint_path(checkpoint_dir, prof.name, task, method, seed, robots)
     stage = _Stage("finetune", "finetune", "unseen", result_path(results_dir, "transfer", task, method, seed),
                    ck / "finetune_latest.pt", ck / "finetune_best.pt", ck / "finetune.json",
                    prof.finetune_iterations, 2)
@@ -453,16 +519,17 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     src = ck / f"{source}.pt"
     if not src.exists() or not (train_status or {}).get("complete"):
         raise ValueError(f"transfer needs a complete training run: {ck} has none (run `python -m hmlib train "
-                         f"--task {task} --method {method} --seed {seed} --profile {prof.name}` first)")
+                         f"--task {task} --method {method} --seed {seed} --profile '{prof.name}' "
+                         f"--robots {robots}` first)")
     st = read_status(stage.status)
     if resume and st and st.get("complete") and stage.latest.exists():
-        print(f"transfer {task} {method} seed{seed} ({prof.name}) is complete: nothing to do")
+        print(f"transfer {task} {method} seed{seed} ({prof.name}, {robots} robots) is complete: nothing to do")
         return stage.csv_path
     trained = load_checkpoint(src)
     _check_identity(trained, _ident("train", task, method, seed, prof,
-                                    robot_bodies(task, "train", prof.n_train_bodies)), src)
-    bodies = robot_bodies(task, "unseen", prof.n_unseen_bodies)
-    ident = _ident("finetune", task, method, seed, prof, bodies)
+                                    robot_bodies(task, "train", prof.n_train_bodies, robots), robots), src)
+    bodies = robot_bodies(task, "unseen", prof.n_unseen_bodies, robots)
+    ident = _ident("finetune", task, method, seed, prof, bodies, robots)
     ident["source"] = source
     state = _prepare_stage(stage, ident, prof, resume, overwrite)
     ft_seed = _derived_seed(seed, 2)
@@ -473,8 +540,14 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     model.load_state_dict(trained["trainer"]["model"])
     obs_norm = ObsNormalizer(env.global_dim)
     obs_norm.load_state_dict(trained["trainer"]["obs_norm"])
-    trainer = PPOTrainer(env, model, bodies, prof.ppo, seed=ft_seed, obs_norm=obs_norm, freeze_obs=True,
+    per_body = obs_norm.node_stats == "body"
+    if per_body:
+        obs_norm = obs_norm.for_new_bodies(len(bodies))
+    trainer = PPOTrainer(env, model, bodies, prof.ppo, seed=ft_seed, obs_norm=obs_norm, freeze_obs=not per_body,
                          total_iterations=prof.finetune_iterations, device=device)
+    if per_body and state is None:  # a resumed run has these statistics in its checkpoint
+        gather_obs_stats(env, model, obs_norm, bodies, prof.ppo.n_steps, _derived_seed(seed, 3) % (2 ** 31),
+                         device)
     evaluator = _make_evaluator(task, bodies, prof, n_threads, arch)
     try:
         _ppo_loop(stage, trainer, evaluator, ident, prof, seed, device, state, progress)
@@ -490,17 +563,22 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
               results_dir: str | Path = "results", checkpoint_dir: str | Path = "checkpoints", body: int = 0,
               split: str = "train", layer: int = -1, net: str = "actor", source: str = "best",
               max_steps: int | None = None, threads: int | None = None, arch: str = "cpu",
-              iterations: int | None = None) -> Path:
+              iterations: int | None = None, robots: str | None = None, overrides: Any = None) -> Path:
     """Deterministic rollout of a trained policy on one body with per-step attention; returns the CSV.
 
     CSV rows (:data:`ATTENTION_COLUMNS`) per step; NPZ alongside with ``attention`` [T, 25, 25]
     (heads averaged), ``stable_rank`` [T], ``reward`` [T], ``body`` [5, 5], ``robot_pos`` [T, 2, n]
     (robot point positions at the state each step's attention was computed on), ``package_pos``
     [T, 2, m] (tasks with a package), ``peak_step``, ``valley_step`` (argmax / argmin of the stable
-    rank), ``layer``, ``net``, ``split``, ``body_index``, ``profile``."""
+    rank), ``layer``, ``net``, ``split``, ``body_index``, ``profile``, ``robots``. ``robots``,
+    ``overrides``, ``iterations``: those of the training run (see :func:`train`). The CSV keeps the
+    rows of other (profile, robots); the NPZ is the latest analysis's (it names its profile and robots).
+    With per-body statistics (node_stats="body"), a training body uses its own; an unseen body's are
+    gathered from a rollout of the frozen policy (:func:`hmlib.ppo.gather_obs_stats`)."""
     import torch
 
-    prof = _with_iterations(validate(task, method, seed, profile), iterations)
+    prof = run_profile(task, method, seed, profile, overrides, iterations)
+    robots = resolve_robots(task, robots)
     if split not in ("train", "unseen"):
         raise ValueError(f"split must be 'train' or 'unseen', got {split!r}")
     if net not in ("actor", "critic"):
@@ -508,7 +586,7 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
     if source not in ("latest", "best"):
         raise ValueError(f"source must be 'latest' or 'best', got {source!r}")
     n_threads = _setup_threads(threads, prof)
-    ck = checkpoint_path(checkpoint_dir, prof.name, task, method, seed)
+    ck = checkpoint_path(checkpoint_dir, prof.name, task, method, seed, robots)
     src = ck / f"{source}.pt"
     if not src.exists():
         raise ValueError(f"attention needs a trained run: {src} does not exist")
@@ -517,10 +595,10 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
         raise ValueError(f"body must be in 0..{n_bodies - 1} for split {split!r}, got {body}")
     trained = load_checkpoint(src)
     _check_identity(trained, _ident("train", task, method, seed, prof,
-                                    robot_bodies(task, "train", prof.n_train_bodies)), src)
-    from hmlib.ppo import ObsNormalizer, cell_masks, deterministic_action
+                                    robot_bodies(task, "train", prof.n_train_bodies, robots), robots), src)
+    from hmlib.ppo import ObsNormalizer, cell_masks, deterministic_action, gather_obs_stats
 
-    the_body = robot_bodies(task, split, n_bodies)[body]
+    the_body = robot_bodies(task, split, n_bodies, robots)[body]
     _seed_everything(seed)
     env = make_vecenv(task, [the_body], 1, EVAL_SEED, n_threads, arch)
     model = build_model(method, env.global_dim, prof.model_overrides)
@@ -528,6 +606,14 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
     model.eval()
     obs_norm = ObsNormalizer(env.global_dim)
     obs_norm.load_state_dict(trained["trainer"]["obs_norm"])
+    body_ix = None
+    if obs_norm.node_stats == "body":
+        if split == "train":
+            body_ix = np.array([body])
+        else:
+            obs_norm = obs_norm.for_new_bodies(1)
+            body_ix = np.array([0])
+            gather_obs_stats(env, model, obs_norm, [the_body], prof.ppo.n_steps, _derived_seed(seed, 3) % (2 ** 31))
     graph = model.graphs([the_body])[torch.zeros(1, dtype=torch.long)]
     mask = cell_masks([the_body])
     limit = int(env.max_episode_steps)
@@ -540,7 +626,7 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
     n_layers = None
     with torch.no_grad():
         for _t in range(steps):
-            n, g = obs_norm.normalize(obs.nodes, obs.globals, mask)
+            n, g = obs_norm.normalize(obs.nodes, obs.globals, mask, body_ix)
             maps = model.attention(n, g, graph, net=net)
             n_layers = len(maps)
             a = maps[layer][0].double()                    # [heads, 25, 25]
@@ -556,18 +642,20 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
             if bool(np.asarray(terminated)[0] or np.asarray(truncated)[0]):
                 break
     layer_idx = layer % n_layers if n_layers else layer
-    rows = [dict(task=task, method=method, seed=seed, profile=prof.name, body=body, step=t, layer=layer_idx,
-                 stable_rank=repr(ranks[t]), reward=repr(rewards[t]), version=hmlib.__version__)
+    rows = [dict(task=task, method=method, seed=seed, profile=prof.name, robots=robots, body=body, step=t,
+                 layer=layer_idx, stable_rank=repr(ranks[t]), reward=repr(rewards[t]), version=hmlib.__version__)
             for t in range(len(ranks))]
     csv_path = result_path(results_dir, "attention", task, method, seed)
-    _rewrite_rows(csv_path, rows, ATTENTION_COLUMNS)
+    others = [r for r in read_rows(csv_path) if r["profile"] != prof.name or r["robots"] != robots]
+    _rewrite_rows(csv_path, others + rows, ATTENTION_COLUMNS)
     sr = np.asarray(ranks)
     extra = {"package_pos": np.stack(package)} if package else {}
     buf = io.BytesIO()
     np.savez_compressed(buf, attention=np.stack(mats).astype(np.float32), stable_rank=sr,
                         reward=np.asarray(rewards), body=np.asarray(the_body, dtype=np.int64),
                         robot_pos=np.stack(positions), peak_step=int(sr.argmax()), valley_step=int(sr.argmin()),
-                        layer=layer_idx, net=net, split=split, body_index=body, profile=prof.name, **extra)
+                        layer=layer_idx, net=net, split=split, body_index=body, profile=prof.name, robots=robots,
+                        **extra)
     _close(env)
     _atomic_write_bytes(result_path(results_dir, "attention", task, method, seed, "npz"), buf.getvalue())
     print(f"attention {task} {method} seed{seed}: {len(ranks)} steps, layer {layer_idx} ({net}); stable rank "
@@ -600,8 +688,12 @@ def _stage_complete(ck: Path, name: str) -> bool:
 def sweep(profile: str = "cpu", tasks: Sequence[str] | None = None, methods: Sequence[str] | None = None,
           seeds: Sequence[int] | None = None, workers: int = 1, threads: int | None = None,
           stages: Sequence[str] = ("train", "transfer", "attention"), results_dir: str | Path = "results",
-          checkpoint_dir: str | Path = "checkpoints", progress: bool = True, dry_run: bool = False) -> int:
+          checkpoint_dir: str | Path = "checkpoints", progress: bool = True, dry_run: bool = False,
+          robots: str | None = None, overrides: Any = None) -> int:
     """Run the grid; returns the number of failed chains (0 = all done).
+
+    ``robots``: the robot set of every chain ("paper" | "hmlib" | None: each task's default);
+    ``overrides``: PPO overrides of every run (the profile name carries them, see :func:`train`).
 
     A chain is train -> transfer -> attention (attention only for Pusher-v0 and HM methods) of one
     (task, method, seed); chains run in up to ``workers`` parallel subprocess streams, each command
@@ -612,13 +704,17 @@ def sweep(profile: str = "cpu", tasks: Sequence[str] | None = None, methods: Seq
     from tqdm.auto import tqdm
 
     prof = get_profile(profile)
+    if overrides:
+        prof = profile_with_overrides(prof, parse_overrides(overrides) if not isinstance(overrides, dict)
+                                      else overrides)
     tasks = list(tasks or hmlib.TASKS)
     methods = list(methods or hmlib.METHODS)
     seeds = list(prof.seeds if seeds is None else seeds)
     for t in tasks:
         for m in methods:
             for s in seeds:
-                validate(t, m, s, profile)
+                validate(t, m, s, prof.name)
+        resolve_robots(t, robots)
     bad = [s for s in stages if s not in ("train", "transfer", "attention")]
     if bad:
         raise ValueError(f"unknown stage(s) {bad}; known: train, transfer, attention")
@@ -633,9 +729,9 @@ def sweep(profile: str = "cpu", tasks: Sequence[str] | None = None, methods: Seq
     chains = [(t, m, s) for t in tasks for m in methods for s in seeds]
 
     def plan(t: str, m: str, s: int) -> list[tuple[str, list[str]]]:
-        ck = checkpoint_path(checkpoint_dir, prof.name, t, m, s)
+        ck = checkpoint_path(checkpoint_dir, prof.name, t, m, s, robots)
         cmds = []
-        base = ["--task", t, "--method", m, "--seed", str(s)] + common
+        base = ["--task", t, "--method", m, "--seed", str(s), "--robots", resolve_robots(t, robots)] + common
         if "train" in stages and not _stage_complete(ck, "train"):
             cmds.append(("train", ["train"] + base + ["--resume"]))
         if "transfer" in stages and not _stage_complete(ck, "finetune"):
@@ -646,7 +742,7 @@ def sweep(profile: str = "cpu", tasks: Sequence[str] | None = None, methods: Seq
         return cmds
 
     def run_chain(t: str, m: str, s: int) -> tuple[tuple[str, str, int], str | None]:
-        ck = checkpoint_path(checkpoint_dir, prof.name, t, m, s)
+        ck = checkpoint_path(checkpoint_dir, prof.name, t, m, s, robots)
         ck.mkdir(parents=True, exist_ok=True)
         for name, cmd in plan(t, m, s):
             with open(ck / f"{name}.log", "a") as log:
@@ -705,7 +801,16 @@ def _pos_int(text: str) -> int:
 
 def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     """Options of ``train`` / ``transfer`` / ``attention`` / ``sweep``."""
-    parser.add_argument("--profile", default="cpu", choices=list(PROFILES), help="protocol profile (default cpu)")
+    parser.add_argument("--profile", default="cpu",
+                        help="protocol profile: smoke, quick, cpu (default), paper; may carry PPO overrides "
+                             "(cpu+node_stats=body, as --set writes it)")
+    parser.add_argument("--robots", default=None, choices=["default", *ROBOT_SETS],
+                        help="robot set: paper (the paper's robots: Walker-v0, Pusher-v0, Carrier-v0) or hmlib "
+                             "(generated, every task); default: paper where the task has it, else hmlib")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override a PPOConfig field (repeatable, e.g. --set node_stats=body --set lr=3e-4); "
+                             "the profile name then carries it (cpu+lr=0.0003+node_stats=body) in rows and "
+                             "checkpoint paths; transfer/attention need the training run's --set")
     parser.add_argument("--results-dir", default="results", help="results root (default results/)")
     parser.add_argument("--checkpoint-dir", default="checkpoints", help="checkpoint root (default checkpoints/)")
     parser.add_argument("--threads", type=_pos_int, default=None,
@@ -750,7 +855,8 @@ def run(args: argparse.Namespace) -> int:
     """Dispatch a parsed command; ValueError -> message on stderr, exit 2."""
     cmd = getattr(args, "_command", None) or args.command
     common = dict(profile=args.profile, results_dir=args.results_dir, checkpoint_dir=args.checkpoint_dir,
-                  threads=args.threads, arch=args.arch, iterations=getattr(args, "iterations", None))
+                  threads=args.threads, arch=args.arch, iterations=getattr(args, "iterations", None),
+                  robots=args.robots, overrides=list(args.overrides or []))
     try:
         if cmd == "train":
             train(args.task, args.method, args.seed, resume=args.resume, overwrite=args.overwrite,

@@ -10,7 +10,10 @@ Normalisers:
 - :class:`ObsNormalizer`: running mean/std per feature KIND: the 8 node features are shared by
   every cell of every body (only non-empty cells are counted and normalised; empty cells stay 0);
   each global feature has its own. Clipped to +-10. Frozen (not updated) for evaluation and during
-  transfer/fine-tuning.
+  transfer/fine-tuning. ``node_stats="cell"``: per (cell slot, feature), shared by bodies;
+  ``node_stats="body"``: per body and (cell slot, feature), globals per body (the original's one
+  VecNormalize per robot); an unseen body's statistics then come from :func:`gather_obs_stats`, a
+  rollout of the frozen policy (no update), and keep updating while fine-tuning on it.
 - :class:`RewardScaler`: per body, rewards are divided by the running std of the discounted return
   of that body's envs (SB3 VecNormalize rule, pooled over the body's copies), clipped to +-10.
 
@@ -83,26 +86,62 @@ class RunningMeanStd:
 
 
 class ObsNormalizer:
-    """Observation normaliser per feature kind, shared across bodies.
+    """Observation normaliser, per feature kind shared across bodies (default) or finer.
 
     ``nodes``: one RunningMeanStd over the 8 node features, fed with every non-empty cell of every
-    env; ``globals``: one over the G global features. ``normalize`` returns float32 tensors,
-    clipped to +-clip, with empty cells set to exactly 0.
+    env; ``globals``: one over the G global features. ``node_stats="cell"`` normalises nodes with
+    one RunningMeanStd per cell slot instead ([25, 8] moments); ``node_stats="body"`` with one
+    RunningMeanStd([25, 8]) and one RunningMeanStd([G]) per body (``n_bodies`` of them; ``update``
+    and ``normalize`` then need ``body_index`` [E], the body of each env). ``normalize`` returns
+    float32 tensors, clipped to +-clip, with empty cells set to exactly 0.
     """
 
     def __init__(self, global_dim: int, clip: float = 10.0, eps: float = 1e-8, enabled: bool = True,
-                 node_stats: str = "kind") -> None:
-        if node_stats not in ("kind", "cell"):
-            raise ValueError(f"node_stats must be 'kind' or 'cell', got {node_stats!r}")
+                 node_stats: str = "kind", n_bodies: int | None = None) -> None:
+        if node_stats not in ("kind", "cell", "body"):
+            raise ValueError(f"node_stats must be 'kind', 'cell' or 'body', got {node_stats!r}")
+        if node_stats == "body" and (n_bodies is None or int(n_bodies) < 1):
+            raise ValueError(f"node_stats='body' needs n_bodies >= 1, got {n_bodies!r}")
         self.node_stats = node_stats
         self.nodes = RunningMeanStd(NODE_DIM)
         self.cells = [RunningMeanStd(NODE_DIM) for _ in range(N_CELLS)] if node_stats == "cell" else []
         self.globals = RunningMeanStd(global_dim)
         self.global_dim = int(global_dim)
         self.clip, self.eps, self.enabled = float(clip), float(eps), bool(enabled)
+        self._make_body_stats(int(n_bodies) if node_stats == "body" else 0)
 
-    def update(self, nodes: np.ndarray, globals_: np.ndarray, cell_mask: np.ndarray) -> None:
-        """nodes: [E, 25, 8]; globals_: [E, G]; cell_mask: [E, 25] bool (non-empty cells)."""
+    # -- per-body statistics (node_stats="body") -----------------------------------------------
+    def _make_body_stats(self, n_bodies: int) -> None:
+        self.body_nodes = [RunningMeanStd((N_CELLS, NODE_DIM)) for _ in range(n_bodies)]  # [25, 8] each
+        self.body_globals = [RunningMeanStd(self.global_dim) for _ in range(n_bodies)]
+
+    @property
+    def n_bodies(self) -> int:
+        """Bodies with their own statistics (0 unless node_stats="body")."""
+        return len(self.body_nodes)
+
+    def for_new_bodies(self, n_bodies: int) -> "ObsNormalizer":
+        """A copy for another set of bodies: the shared statistics kept, per-body ones (node_stats
+        "body") fresh for ``n_bodies`` bodies, to be filled by :func:`gather_obs_stats`."""
+        other = ObsNormalizer(self.global_dim, self.clip, self.eps, self.enabled, node_stats=self.node_stats,
+                              n_bodies=n_bodies if self.node_stats == "body" else None)
+        state = self.state_dict()
+        state["body_nodes"], state["body_globals"] = other.state_dict()["body_nodes"], other.state_dict()["body_globals"]
+        other.load_state_dict(state)
+        return other
+
+    def _bodies(self, body_index: np.ndarray | None, n_envs: int) -> np.ndarray:
+        if body_index is None:
+            raise ValueError("node_stats='body' needs body_index (the body of each env)")
+        bi = np.asarray(body_index, dtype=np.int64).reshape(-1)
+        if bi.shape[0] != n_envs or (bi.size and (bi.min() < 0 or bi.max() >= self.n_bodies)):
+            raise ValueError(f"body_index must hold {n_envs} indices in 0..{self.n_bodies - 1}, got {bi.tolist()[:8]}")
+        return bi
+
+    def update(self, nodes: np.ndarray, globals_: np.ndarray, cell_mask: np.ndarray,
+               body_index: np.ndarray | None = None) -> None:
+        """nodes: [E, 25, 8]; globals_: [E, G]; cell_mask: [E, 25] bool (non-empty cells);
+        body_index: [E] body of each env (needed by node_stats="body", ignored otherwise)."""
         if not self.enabled:
             return
         nodes = np.asarray(nodes)
@@ -111,21 +150,40 @@ class ObsNormalizer:
         for c, rms in enumerate(self.cells):
             rms.update(nodes[mask[:, c], c])
         self.globals.update(np.asarray(globals_))
+        if self.node_stats == "body":
+            bi = self._bodies(body_index, nodes.shape[0])
+            for b in np.unique(bi):  # a body's empty cells are always empty: their moments stay unused
+                self.body_nodes[b].update(nodes[bi == b])
+                self.body_globals[b].update(np.asarray(globals_)[bi == b])
 
     def _node_moments(self) -> tuple[np.ndarray, np.ndarray]:
         if self.node_stats == "cell":  # [25, 8]
             return np.stack([r.mean for r in self.cells]), np.stack([r.var for r in self.cells])
         return self.nodes.mean, self.nodes.var
 
-    def normalize(self, nodes: np.ndarray, globals_: np.ndarray,
-                  cell_mask: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        """Normalised (nodes [E, 25, 8] float32, globals [E, G] float32)."""
+    def _moments(self, n_envs: int, body_index: np.ndarray | None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(node mean, node var, global mean, global var), broadcastable to [E, 25, 8] / [E, G]."""
+        if self.node_stats == "body":
+            bi = self._bodies(body_index, n_envs)
+            nm = np.stack([r.mean for r in self.body_nodes])[bi]   # [E, 25, 8]
+            nv = np.stack([r.var for r in self.body_nodes])[bi]
+            gm = np.stack([r.mean for r in self.body_globals])[bi]  # [E, G]
+            gv = np.stack([r.var for r in self.body_globals])[bi]
+            return nm, nv, gm, gv
+        nm, nv = self._node_moments()
+        return nm, nv, self.globals.mean, self.globals.var
+
+    def normalize(self, nodes: np.ndarray, globals_: np.ndarray, cell_mask: np.ndarray,
+                  body_index: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Normalised (nodes [E, 25, 8] float32, globals [E, G] float32); ``body_index`` [E] as in
+        :meth:`update`."""
         nodes = np.asarray(nodes, dtype=np.float64)
         globals_ = np.asarray(globals_, dtype=np.float64)
         if self.enabled:
-            mean, var = self._node_moments()
+            mean, var, gmean, gvar = self._moments(nodes.shape[0], body_index)
             n = np.clip((nodes - mean) / np.sqrt(var + self.eps), -self.clip, self.clip)
-            g = np.clip((globals_ - self.globals.mean) / np.sqrt(self.globals.var + self.eps), -self.clip, self.clip)
+            g = np.clip((globals_ - gmean) / np.sqrt(gvar + self.eps), -self.clip, self.clip)
         else:
             n, g = nodes, globals_
         n = n * np.asarray(cell_mask, dtype=np.float64)[..., None]
@@ -134,6 +192,8 @@ class ObsNormalizer:
     def state_dict(self) -> dict[str, Any]:
         return {"nodes": self.nodes.state_dict(), "globals": self.globals.state_dict(),
                 "cells": [r.state_dict() for r in self.cells], "node_stats": self.node_stats,
+                "body_nodes": [r.state_dict() for r in self.body_nodes],
+                "body_globals": [r.state_dict() for r in self.body_globals],
                 "global_dim": self.global_dim, "clip": self.clip, "eps": self.eps, "enabled": self.enabled}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -143,6 +203,11 @@ class ObsNormalizer:
         self.node_stats = state.get("node_stats", "kind")
         self.cells = [RunningMeanStd(NODE_DIM) for _ in state.get("cells", [])]
         for r, st in zip(self.cells, state.get("cells", [])):
+            r.load_state_dict(st)
+        self._make_body_stats(len(state.get("body_nodes", [])))
+        for r, st in zip(self.body_nodes, state.get("body_nodes", [])):
+            r.load_state_dict(st)
+        for r, st in zip(self.body_globals, state.get("body_globals", [])):
             r.load_state_dict(st)
         self.nodes.load_state_dict(state["nodes"])
         self.globals.load_state_dict(state["globals"])
@@ -319,7 +384,8 @@ class PPOTrainer:
         self.body_ids = torch.as_tensor(self.body_index, device=self.device)
         self.graph_env = self.graph_all[self.body_ids]                # per env [E, ...]
         self.obs_norm = obs_norm if obs_norm is not None else ObsNormalizer(
-            env.global_dim, cfg.obs_clip, cfg.norm_eps, enabled=cfg.norm_obs, node_stats=cfg.node_stats)
+            env.global_dim, cfg.obs_clip, cfg.norm_eps, enabled=cfg.norm_obs, node_stats=cfg.node_stats,
+            n_bodies=self.n_bodies)
         self.freeze_obs = bool(freeze_obs)
         self.reward_scaler = RewardScaler(self.body_index, self.n_bodies, cfg.gamma, cfg.reward_clip,
                                           cfg.norm_eps, enabled=cfg.norm_reward)
@@ -338,8 +404,8 @@ class PPOTrainer:
 
     def _prep(self, obs: Any, update: bool) -> tuple[torch.Tensor, torch.Tensor]:
         if update and not self.freeze_obs:
-            self.obs_norm.update(obs.nodes, obs.globals, self.cell_mask)
-        n, g = self.obs_norm.normalize(obs.nodes, obs.globals, self.cell_mask)
+            self.obs_norm.update(obs.nodes, obs.globals, self.cell_mask, self.body_index)
+        n, g = self.obs_norm.normalize(obs.nodes, obs.globals, self.cell_mask, self.body_index)
         return n.to(self.device), g.to(self.device)
 
     @torch.no_grad()
@@ -366,7 +432,8 @@ class PPOTrainer:
             scaled = self.reward_scaler(reward, done)
             boot = truncated & ~terminated
             if self.cfg.bootstrap_truncation and boot.any():
-                fn, fg = self.obs_norm.normalize(info["final_obs"].nodes, info["final_obs"].globals, self.cell_mask)
+                fn, fg = self.obs_norm.normalize(info["final_obs"].nodes, info["final_obs"].globals, self.cell_mask,
+                                                 self.body_index)
                 idx = torch.as_tensor(np.flatnonzero(boot), device=dev)
                 v_final = self.model.value(fn.to(dev)[idx], fg.to(dev)[idx], self.graph_env[idx])
                 trunc_values[t, idx] = v_final.float()
@@ -481,14 +548,57 @@ def deterministic_action(model: nn.Module, nodes: torch.Tensor, globals_: torch.
     return model.act(nodes, globals_, graph, deterministic=True)[0]
 
 
+def sampled_action(model: nn.Module, nodes: torch.Tensor, globals_: torch.Tensor, graph: Any,
+                   generator: torch.Generator) -> torch.Tensor:
+    """Action [B, 25] sampled from the policy (mean + fixed std 0.9 x N(0, 1) noise drawn from
+    ``generator``, 0 off the actuators), the same as ``model.act(..., generator=generator)`` without
+    the critic's forward pass where the model exposes ``mean_action`` and ``log_std``."""
+    fn, log_std = getattr(model, "mean_action", None), getattr(model, "log_std", None)
+    if callable(fn) and isinstance(log_std, torch.Tensor) and hasattr(graph, "act_mask"):
+        mu = fn(nodes, globals_, graph)
+        noise = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+        return (mu + log_std.exp() * noise) * graph.act_mask
+    return model.act(nodes, globals_, graph, generator=generator)[0]
+
+
+@torch.no_grad()
+def gather_obs_stats(env: Any, model: nn.Module, obs_norm: ObsNormalizer, bodies: Sequence[np.ndarray],
+                     steps: int, seed: int, device: str | torch.device = "cpu") -> int:
+    """Fill ``obs_norm``'s statistics of ``bodies`` from a rollout of the FROZEN policy.
+
+    For zero-shot with per-body statistics (node_stats="body"): every env of ``env`` (a VecEnv over
+    ``bodies``, env e runs body ``env.body_index[e]``) is reset with ``seed`` and plays ``steps``
+    steps with actions sampled from the policy (fixed std 0.9, noise from a torch.Generator seeded
+    with ``seed``: the global torch RNG is not touched), the statistics updated before each step as
+    in training rollouts. No gradient, no optimiser, no reward scaler: the weights are untouched and
+    the rollout's rewards are discarded. Returns the number of observations counted (steps x E)."""
+    device = torch.device(device)
+    model.eval()
+    body_index = np.asarray(env.body_index, dtype=np.int64)
+    mask = cell_masks(bodies)[body_index]
+    graph = _to_device(model.graphs([np.asarray(b) for b in bodies]), device)[
+        torch.as_tensor(body_index, device=device)]
+    gen = torch.Generator(device=device).manual_seed(int(seed))
+    obs = env.reset(seed=int(seed))
+    for _ in range(int(steps)):
+        obs_norm.update(obs.nodes, obs.globals, mask, body_index)
+        n, g = obs_norm.normalize(obs.nodes, obs.globals, mask, body_index)
+        action = sampled_action(model, n.to(device), g.to(device), graph, gen)
+        obs, _reward, _term, _trunc, _info = env.step(action.cpu().numpy().astype(np.float64))
+    return int(steps) * int(env.num_envs)
+
+
 class Evaluator:
-    """Deterministic evaluation of a policy on a fixed set of bodies.
+    """Evaluation of a policy on a fixed set of bodies, deterministic (ours) or stochastic (the paper's).
 
     One VecEnv with ``episodes`` copies per body; every env plays exactly one episode from a reset
     with ``seed`` and the extra ``env.reset`` keywords ``reset_options`` (the same every call, so
     evaluations are repeatable; Catcher: ``{"catcher_offsets": [E, 2]}`` fixes the package offsets
-    per episode index), mean actions, frozen observation statistics; the return is the
-    sum of all (raw) rewards of the episode, capped at ``max_steps`` steps if given.
+    per episode index), frozen observation statistics; the return is the sum of all (raw) rewards
+    of the episode, capped at ``max_steps`` steps if given. Actions: the mean action by default;
+    with ``stochastic=True`` sampled with the policy's fixed std (the paper's protocol,
+    original-code.md §4.3), the noise drawn from a torch.Generator seeded with
+    :meth:`stochastic_seed` (``seed + iteration``): repeatable, and the training RNG is not touched.
     """
 
     def __init__(self, env: Any, bodies: Sequence[np.ndarray], episodes: int = 1, seed: int = 12345,
@@ -503,20 +613,29 @@ class Evaluator:
         self.max_steps = limit if max_steps is None else min(int(max_steps), limit)
         self.reset_options = reset_options
 
+    def stochastic_seed(self, iteration: int) -> int:
+        """Seed of the action noise of the stochastic evaluation at ``iteration``."""
+        return self.seed + int(iteration)
+
     @torch.no_grad()
-    def evaluate(self, model: nn.Module, obs_norm: ObsNormalizer,
-                 device: str | torch.device = "cpu") -> np.ndarray:
-        """Returns per-episode returns [n_bodies, episodes] (float64)."""
+    def evaluate(self, model: nn.Module, obs_norm: ObsNormalizer, device: str | torch.device = "cpu",
+                 stochastic: bool = False, iteration: int = 0) -> np.ndarray:
+        """Returns per-episode returns [n_bodies, episodes] (float64); ``stochastic``: sampled
+        actions seeded by ``iteration`` (see the class docstring), else mean actions."""
         device = torch.device(device)
         model.eval()
         graph = _to_device(model.graphs(self.bodies), device)[torch.as_tensor(self.body_index, device=device)]
+        gen = torch.Generator(device=device).manual_seed(self.stochastic_seed(iteration)) if stochastic else None
         obs = self.env.reset(seed=self.seed, **(self.reset_options or {}))
         E = self.env.num_envs
         ret = np.zeros(E)
         active = np.ones(E, dtype=bool)
         for _ in range(self.max_steps):
-            n, g = obs_norm.normalize(obs.nodes, obs.globals, self.cell_mask)
-            action = deterministic_action(model, n.to(device), g.to(device), graph)
+            n, g = obs_norm.normalize(obs.nodes, obs.globals, self.cell_mask, self.body_index)
+            if gen is not None:
+                action = sampled_action(model, n.to(device), g.to(device), graph, gen)
+            else:
+                action = deterministic_action(model, n.to(device), g.to(device), graph)
             obs, reward, terminated, truncated, _info = self.env.step(action.cpu().numpy().astype(np.float64))
             ret += np.where(active, np.asarray(reward, dtype=np.float64), 0.0)
             active &= ~(np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool))

@@ -18,6 +18,13 @@
    have the same score distribution).
 
 :func:`load_robot_set` reads and validates a set (ValueError on a missing or corrupt file).
+
+Robot SETS: ``hmlib`` (the generated sets above, every task) and ``paper`` (the 25 bodies per task
+that the paper's code loads, for Walker-v0, Pusher-v0 and Carrier-v0 only:
+``hmlib/data/robots/paper/<task>.json``, copied with their provenance from the authors' public
+repository; 0..14 train, 15..24 unseen, a split inferred, see each file's ``why``).
+:func:`resolve_robots` turns a run's choice (None / "default" -> ``paper`` where the task has it,
+else ``hmlib``) into the concrete name that runs record.
 """
 from __future__ import annotations
 
@@ -39,6 +46,8 @@ from hmlib import morphology as M
 FORMAT = "hmlib-robot-set"
 FORMAT_VERSION = 1
 DATA_DIR = Path(__file__).resolve().parent / "data" / "robots"
+PAPER_DIR = DATA_DIR / "paper"
+ROBOT_SETS: tuple[str, ...] = ("paper", "hmlib")
 N_TRAIN, N_UNSEEN = 15, 10
 SIMILARITY_LIMIT = 0.7
 
@@ -79,6 +88,8 @@ class RobotSet:
     parameters: dict[str, Any] = field(default_factory=dict)
     version: int = FORMAT_VERSION
     meta: dict[str, Any] = field(default_factory=dict)
+    robots: str = "hmlib"
+    """Which set: "hmlib" (generated, with screening scores) or "paper" (scores NaN)."""
 
     @property
     def bodies(self) -> list[np.ndarray]:
@@ -291,11 +302,59 @@ def validate_robot_set(rs: RobotSet) -> None:
         raise ValueError(f"{rs.task}: bodies {i} and {j} share {sim[i, j]:.0%} of their cells (limit {limit:.0%})")
 
 
-def load_robot_set(task: str, path: Path | str | None = None) -> RobotSet:
-    """The validated robot set of ``task`` from ``path`` (default hmlib/data/robots/<task>.json);
-    ValueError if it is missing, unreadable or breaks the set's rules."""
+def paper_tasks() -> tuple[str, ...]:
+    """Tasks that have the paper's robot set (a file under hmlib/data/robots/paper/), in TASKS order."""
+    return tuple(t for t in TASKS if (PAPER_DIR / f"{t}.json").is_file())
+
+
+def default_robots(task: str) -> str:
+    """The robot set a run of ``task`` uses by default: "paper" where the task has it, else "hmlib"."""
+    return "paper" if task in paper_tasks() else "hmlib"
+
+
+def resolve_robots(task: str, robots: str | None = None) -> str:
+    """The concrete set name for a run: None or "default" -> :func:`default_robots`; "paper" on a
+    task without the paper's set, or an unknown name, raise ValueError (naming what is allowed)."""
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; known: {', '.join(TASKS)}")
+    if robots is None or robots == "default":
+        return default_robots(task)
+    if robots not in ROBOT_SETS:
+        raise ValueError(f"unknown robot set {robots!r}; known: {', '.join(ROBOT_SETS)} (or default)")
+    if robots == "paper" and task not in paper_tasks():
+        raise ValueError(f"{task} has no paper robot set; the tasks that have one: {', '.join(paper_tasks())} "
+                         f"(use --robots hmlib)")
+    return robots
+
+
+def _load_paper_set(task: str, p: Path) -> RobotSet:
+    """The paper's set from its provenance JSON (``task``, ``source``, ``why``, ``train``, ``unseen``)."""
+    try:
+        doc = json.loads(p.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"robot set {p} is not readable JSON: {exc}") from None
+    try:
+        if doc.get("task") != task:
+            raise ValueError(f"robot set {p} is for {doc.get('task')!r}, not {task!r}")
+        train = [parse_body(b) for b in doc["train"]]
+        unseen = [parse_body(b) for b in doc["unseen"]]
+        rs = RobotSet(task=task, train=train, unseen=unseen, train_scores=[math.nan] * len(train),
+                      unseen_scores=[math.nan] * len(unseen), seed=-1, parameters={},
+                      meta={"source": str(doc["source"]), "why": str(doc.get("why", ""))}, robots="paper")
+    except (KeyError, TypeError, AttributeError, ValueError) as exc:
+        raise ValueError(f"robot set {p} is malformed: missing or bad field {exc}") from None
+    validate_robot_set(rs)
+    return rs
+
+
+def load_robot_set(task: str, path: Path | str | None = None, robots: str = "hmlib") -> RobotSet:
+    """The validated robot set of ``task``: ``robots`` = "hmlib" (default; the generated set,
+    ``path`` default hmlib/data/robots/<task>.json) or "paper" (hmlib/data/robots/paper/<task>.json),
+    or "default" (:func:`default_robots`). ValueError if it is missing, unreadable or breaks the
+    set's rules (15 + 10 valid bodies, pairwise similarity < 70%)."""
+    robots = resolve_robots(task, robots)
+    if robots == "paper":
+        return _load_paper_set(task, Path(path) if path is not None else PAPER_DIR / f"{task}.json")
     p = Path(path) if path is not None else robot_set_path(task)
     if not p.is_file():
         raise ValueError(f"no robot set for {task} at {p}: run `python -m hmlib robots --task {task}`")
