@@ -6,7 +6,13 @@ Layout read here (written by :mod:`hmlib.experiments`; one tidy row per (evaluat
 - ``results/transfer/<task>/<method>/seed<S>.csv``  phase "finetune", split "unseen"; iteration 0 = zero-shot
 - ``results/attention/<task>/<method>/seed<S>.csv`` (+ ``.npz``): stable rank per rollout step and layer
 
-The paper's digitised mean curves are package data (``hmlib/data/paper_curves.csv``).
+The paper's digitised mean curves are package data (``hmlib/data/paper_curves.csv``); they are
+stochastic returns (sampled actions), so curves compare against ``eval_return_stochastic`` by
+default (``metric="stochastic"``; ``"deterministic"`` shows ``eval_return``).
+Rows of different robot sets (``robots``) are never averaged together: loading keeps one set per
+task (``robots="default"``: the task's default set, as the runs resolve it) and aggregation groups
+by it. Files written before the ``robots`` / ``eval_return_stochastic`` columns existed read as
+robots "hmlib" (they were made with the generated sets) and NaN.
 Every function that can meet bad input raises ``ValueError`` with a message that says what to fix.
 """
 from __future__ import annotations
@@ -27,7 +33,7 @@ PAPER_CURVES = Path(hmlib.__file__).resolve().parent / "data" / "paper_curves.cs
 
 #: methods beyond the paper's four that the models also provide (future-work extensions)
 EXTENSION_METHODS: tuple[str, ...] = ("hm-nd",)
-FALLBACK_PROFILES: tuple[str, ...] = ("smoke", "cpu", "paper")
+FALLBACK_PROFILES: tuple[str, ...] = ("smoke", "quick", "cpu", "paper")
 
 KINDS: dict[str, tuple[str, str]] = {  # kind -> (phase, split)
     "train": ("train", "train"),
@@ -37,6 +43,11 @@ RESULT_COLUMNS: tuple[str, ...] = (
     "task", "method", "seed", "profile", "phase", "iteration", "env_steps", "body", "split",
     "eval_return", "wall_s", "version",
 )
+#: columns added later: a file without them is accepted, its rows take these values
+OPTIONAL_COLUMNS: dict[str, Any] = {"robots": "hmlib", "eval_return_stochastic": math.nan}
+ROBOT_SETS: tuple[str, ...] = ("paper", "hmlib")
+#: notebook ``metric`` -> results column
+METRICS: dict[str, str] = {"stochastic": "eval_return_stochastic", "deterministic": "eval_return"}
 ATTENTION_COLUMNS: tuple[str, ...] = (
     "task", "method", "seed", "profile", "body", "step", "layer", "stable_rank", "reward", "version",
 )
@@ -154,10 +165,17 @@ class Params:
     figures_dir: Path
     run: bool
     extra: dict[str, Any] = field(default_factory=dict)
+    robots: str = "default"  # "default" (each task's default set) | "paper" | "hmlib"
+    metric: str = "stochastic"  # curves: "stochastic" (the paper's protocol) | "deterministic"
+
+    def robots_of(self, task: str) -> str:
+        """The concrete robot set shown for ``task``."""
+        return resolve_robots(task, self.robots)
 
     def describe(self) -> str:
         seeds = "all found" if self.seeds is None else ", ".join(map(str, self.seeds))
-        return (f"profile={self.profile}  run={self.run}\n"
+        sets = ", ".join(f"{t}: {self.robots_of(t)}" for t in self.tasks)
+        return (f"profile={self.profile}  run={self.run}  metric={self.metric}\nrobots:  {sets}\n"
                 f"tasks:   {', '.join(self.tasks)}\nmethods: {', '.join(self.methods)}\nseeds:   {seeds}\n"
                 f"results: {self.results_dir}\nfigures: {self.figures_dir}")
 
@@ -165,18 +183,30 @@ class Params:
 def check_params(profile: str, tasks: Any = None, methods: Any = None, seeds: Any = None,
                  results_dir: str | Path = "results", figures_dir: str | Path = "figures",
                  run: bool = False, *, task_choices: Sequence[str] | None = None,
-                 method_choices: Sequence[str] | None = None, **extra: Any) -> Params:
+                 method_choices: Sequence[str] | None = None, robots: str = "default",
+                 metric: str = "stochastic", **extra: Any) -> Params:
     """Validate a notebook's parameters; the first code cell of every notebook calls this.
 
     ``tasks``/``methods``: a list, a comma-separated string or None/"all" (all of them);
     ``seeds``: a list of ints or None/"all" (every seed found in results_dir);
     ``task_choices``/``method_choices`` narrow the allowed names (e.g. the HM methods for attention).
     ``results_dir`` must exist unless ``run`` is true (then it is created); ``figures_dir`` is created.
-    Raises ValueError naming the bad parameter and the allowed values.
+    ``profile`` may carry PPO overrides (``cpu+node_stats=body``, an ablation's name).
+    ``robots``: "default" (each task's default set: paper where it has one), "paper" or "hmlib".
+    ``metric``: which evaluation the curves show, "stochastic" (the paper's protocol, default) or
+    "deterministic". Raises ValueError naming the bad parameter and the allowed values.
     """
     profiles = known_profiles()
-    if not isinstance(profile, str) or profile not in profiles:
+    if not isinstance(profile, str) or profile.split("+")[0] not in profiles:
         raise ValueError(f"unknown profile {profile!r}; known profiles: {', '.join(profiles)}")
+    if "+" in profile:
+        from hmlib.config import get_profile
+
+        get_profile(profile)  # the overrides must parse (ValueError naming the field)
+    if metric not in METRICS:
+        raise ValueError(f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
+    if robots not in ("default", *ROBOT_SETS):
+        raise ValueError(f"unknown robots {robots!r}; known: default, {', '.join(ROBOT_SETS)}")
     if not isinstance(run, (bool, np.bool_)):
         raise ValueError(f"run must be True or False, got {run!r}")
     t = _as_names(tasks, tuple(task_choices) if task_choices else TASKS, "task")
@@ -193,9 +223,19 @@ def check_params(profile: str, tasks: Any = None, methods: Any = None, seeds: An
             raise ValueError(f"results_dir {str(rdir)!r} does not exist: run the experiments first "
                              f"(`make reproduce PROFILE={profile}`) or set run=True")
         rdir.mkdir(parents=True)
+    for task in t:
+        resolve_robots(task, robots)  # "paper" on a task without it: ValueError listing those that have one
     fdir = resolve_path(figures_dir)
     fdir.mkdir(parents=True, exist_ok=True)
-    return Params(profile, t, m, s, rdir, fdir, bool(run), dict(extra))
+    return Params(profile, t, m, s, rdir, fdir, bool(run), dict(extra), str(robots), str(metric))
+
+
+def resolve_robots(task: str, robots: str | None = "default") -> str:
+    """The concrete robot set of ``task`` for ``robots`` ("default" / None: the runs' default;
+    :func:`hmlib.robots.resolve_robots`)."""
+    from hmlib.robots import resolve_robots as resolve
+
+    return resolve(task, robots)
 
 
 # --------------------------------------------------------------------------- loading
@@ -232,9 +272,12 @@ def validate_results(df: pd.DataFrame, kind: str, source: str = "results") -> pd
     missing = [c for c in RESULT_COLUMNS if c not in df.columns]
     if missing:
         raise ValueError(f"{source}: missing column(s) {', '.join(missing)}; expected {', '.join(RESULT_COLUMNS)}")
-    if df.empty:
-        return df.loc[:, list(RESULT_COLUMNS)].copy()
     df = df.copy()
+    for col, default in OPTIONAL_COLUMNS.items():  # files from before these columns existed
+        if col not in df.columns:
+            df[col] = default
+    if df.empty:
+        return df.loc[:, list(RESULT_COLUMNS) + list(OPTIONAL_COLUMNS)].copy()
     for col in ("seed", "iteration", "body"):
         num = pd.to_numeric(df[col], errors="coerce")
         if num.isna().any() or (num < 0).any() or (num != np.floor(num)).any():
@@ -245,6 +288,16 @@ def validate_results(df: pd.DataFrame, kind: str, source: str = "results") -> pd
         if col == "eval_return" and not np.isfinite(num.to_numpy(dtype=float)).all():
             raise ValueError(f"{source}: eval_return holds non-numbers or non-finite values")
         df[col] = num.astype("float64")
+    stoch = df["eval_return_stochastic"]
+    num = pd.to_numeric(stoch, errors="coerce")
+    bad = (num.isna() & stoch.notna() & (stoch.astype(str).str.strip() != "")) | np.isinf(num.to_numpy(dtype=float))
+    if bad.any():
+        raise ValueError(f"{source}: eval_return_stochastic holds non-numbers or infinite values (empty = not measured)")
+    df["eval_return_stochastic"] = num.astype("float64")
+    df["robots"] = df["robots"].fillna(OPTIONAL_COLUMNS["robots"]).astype(str)
+    bad_sets = set(df["robots"]) - set(ROBOT_SETS)
+    if bad_sets:
+        raise ValueError(f"{source}: unknown robot set(s) {sorted(bad_sets)}; known: {', '.join(ROBOT_SETS)}")
     phase, split = KINDS[kind]
     bad_phase = set(df["phase"].astype(str)) - {phase}
     if bad_phase:
@@ -258,17 +311,18 @@ def validate_results(df: pd.DataFrame, kind: str, source: str = "results") -> pd
             raise ValueError(f"{source}: unknown {col}(s) {sorted(bad)}")
     for col in ("task", "method", "profile", "phase", "split", "version"):
         df[col] = df[col].astype(str)
-    key = ["task", "method", "seed", "profile", "iteration", "body"]
+    key = ["task", "method", "seed", "profile", "robots", "iteration", "body"]
     df = df.drop_duplicates(subset=key, keep="last").sort_values(key, kind="stable").reset_index(drop=True)
     return df.loc[:, list(RESULT_COLUMNS) + [c for c in df.columns if c not in RESULT_COLUMNS]]
 
 
 def read_results(results_dir: str | Path, kind: str, tasks: Iterable[str] = TASKS,
                  methods: Iterable[str] = METHODS, seeds: Iterable[int] | None = None,
-                 profile: str | None = None) -> pd.DataFrame:
+                 profile: str | None = None, robots: str | None = None) -> pd.DataFrame:
     """All rows of ``kind`` ("train" | "transfer") for the given tasks/methods/seeds (None = all found).
 
-    ``profile`` keeps only rows of that profile. Returns the validated tidy table (maybe empty).
+    ``profile`` keeps only rows of that profile; ``robots`` only rows of that robot set per task
+    ("default": each task's default set; None: every set). Returns the validated tidy table (maybe empty).
     """
     frames = []
     for task in tasks:
@@ -292,6 +346,9 @@ def read_results(results_dir: str | Path, kind: str, tasks: Iterable[str] = TASK
     df = pd.concat(frames, ignore_index=True)
     if profile is not None:
         df = df[df["profile"] == profile].reset_index(drop=True)
+    if robots is not None:
+        want = {t: resolve_robots(t, robots) for t in set(df["task"])}
+        df = df[df["robots"] == df["task"].map(want)].reset_index(drop=True)
     return df
 
 
@@ -300,17 +357,30 @@ def load_results(params: Params, kind: str, *, require: bool = True) -> pd.DataF
 
     Prints which (task, method, seed) runs are missing so a figure with gaps says so.
     """
-    df = read_results(params.results_dir, kind, params.tasks, params.methods, params.seeds, params.profile)
+    df = read_results(params.results_dir, kind, params.tasks, params.methods, params.seeds, params.profile,
+                      params.robots)
     missing = missing_runs(params, kind, df)
     if df.empty:
         if require:
             others = read_results(params.results_dir, kind, params.tasks, params.methods, params.seeds)
             hint = ""
             if not others.empty:
-                hint = f" (there are {kind} rows of profile(s) {sorted(others['profile'].unique())})"
-            raise ValueError(f"no {kind} results of profile {params.profile!r} in {params.results_dir}{hint}; "
-                             f"run `make reproduce PROFILE={params.profile}` or set run=True")
+                hint = f" (there are {kind} rows of profile(s) {sorted(others['profile'].unique())}"
+                same = others[others["profile"] == params.profile]
+                if not same.empty:
+                    hint += f"; of profile {params.profile!r} with robots {sorted(same['robots'].unique())}"
+                hint += ")"
+            sets = ", ".join(f"{t}: {params.robots_of(t)}" for t in params.tasks)
+            raise ValueError(f"no {kind} results of profile {params.profile!r} and robots ({sets}) in "
+                             f"{params.results_dir}{hint}; run `make reproduce PROFILE={params.profile}`, "
+                             f"set run=True or choose another robots")
         return df
+    col = METRICS[params.metric]
+    unmeasured = df[df[col].isna()].groupby(["task", "method", "seed"]).size()
+    if len(unmeasured):
+        shown = ", ".join(f"{t}/{m}/seed{s}" for t, m, s in list(unmeasured.index)[:8])
+        print(f"note: {len(unmeasured)} {kind} run(s) have no {col} (made before it was recorded): {shown}; "
+              f"their curves are left out of metric={params.metric!r} (metric='deterministic' shows them)")
     if missing:
         shown = ", ".join(f"{t}/{m}/seed{s}" for t, m, s in missing[:8])
         more = f" and {len(missing) - 8} more" if len(missing) > 8 else ""
@@ -325,7 +395,8 @@ def missing_runs(params: Params, kind: str, df: pd.DataFrame | None = None) -> l
     union of seeds found for any task/method, so a run missing for one method is still reported.
     """
     if df is None:
-        df = read_results(params.results_dir, kind, params.tasks, params.methods, params.seeds, params.profile)
+        df = read_results(params.results_dir, kind, params.tasks, params.methods, params.seeds, params.profile,
+                          params.robots)
     seeds = params.seeds
     if seeds is None:
         seeds = profile_seeds(params.profile) or tuple(sorted(set(df["seed"].tolist()))) or ()
@@ -371,29 +442,44 @@ def load_paper_curves(phase: str | None = None, path: str | Path = PAPER_CURVES)
 
 # --------------------------------------------------------------------------- aggregation
 
-def per_seed_curves(df: pd.DataFrame) -> pd.DataFrame:
-    """Mean return over bodies per evaluation: one row per (task, method, seed, iteration).
+def _with_robots(df: pd.DataFrame) -> pd.DataFrame:
+    return df if "robots" in df.columns else df.assign(robots=OPTIONAL_COLUMNS["robots"])
 
-    Columns: task, method, seed, iteration, env_steps, mean_return, n_bodies.
+
+def per_seed_curves(df: pd.DataFrame, metric: str = "deterministic") -> pd.DataFrame:
+    """Mean return over bodies per evaluation: one row per (task, method, robots, seed, iteration).
+
+    ``metric``: "deterministic" (``eval_return``) or "stochastic" (``eval_return_stochastic``;
+    evaluations without it are left out). Columns: task, method, robots, seed, iteration,
+    env_steps, mean_return, n_bodies.
     """
+    if metric not in METRICS:
+        raise ValueError(f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
+    cols = ["task", "method", "robots", "seed", "iteration", "env_steps", "mean_return", "n_bodies"]
+    col = METRICS[metric]
+    if df.empty or col not in df.columns:
+        return pd.DataFrame(columns=cols)
+    df = _with_robots(df)
+    df = df[df[col].notna()]
     if df.empty:
-        return pd.DataFrame(columns=["task", "method", "seed", "iteration", "env_steps", "mean_return", "n_bodies"])
-    g = df.groupby(["task", "method", "seed", "iteration"], sort=True)
-    out = g.agg(env_steps=("env_steps", "max"), mean_return=("eval_return", "mean"),
+        return pd.DataFrame(columns=cols)
+    g = df.groupby(["task", "method", "robots", "seed", "iteration"], sort=True)
+    out = g.agg(env_steps=("env_steps", "max"), mean_return=(col, "mean"),
                 n_bodies=("body", "nunique")).reset_index()
-    return out
+    return out[cols]
 
 
 def seed_summary(curves: pd.DataFrame) -> pd.DataFrame:
-    """Mean and spread over seeds of :func:`per_seed_curves`: one row per (task, method, iteration).
+    """Mean and spread over seeds of :func:`per_seed_curves`: one row per (task, method, robots, iteration).
 
-    Columns: task, method, iteration, env_steps, mean, std (sample std over seeds; 0 for one seed),
-    min, max, n_seeds.
+    Columns: task, method, robots, iteration, env_steps, mean, std (sample std over seeds; 0 for
+    one seed), min, max, n_seeds.
     """
-    cols = ["task", "method", "iteration", "env_steps", "mean", "std", "min", "max", "n_seeds"]
+    cols = ["task", "method", "robots", "iteration", "env_steps", "mean", "std", "min", "max", "n_seeds"]
     if curves.empty:
         return pd.DataFrame(columns=cols)
-    g = curves.groupby(["task", "method", "iteration"], sort=True)
+    curves = _with_robots(curves)
+    g = curves.groupby(["task", "method", "robots", "iteration"], sort=True)
     out = g.agg(env_steps=("env_steps", "mean"), mean=("mean_return", "mean"), std=("mean_return", "std"),
                 min=("mean_return", "min"), max=("mean_return", "max"),
                 n_seeds=("seed", "nunique")).reset_index()
@@ -401,9 +487,9 @@ def seed_summary(curves: pd.DataFrame) -> pd.DataFrame:
     return out[cols]
 
 
-def aggregate(df: pd.DataFrame) -> pd.DataFrame:
-    """Bodies then seeds: ``seed_summary(per_seed_curves(df))``."""
-    return seed_summary(per_seed_curves(df))
+def aggregate(df: pd.DataFrame, metric: str = "deterministic") -> pd.DataFrame:
+    """Bodies then seeds: ``seed_summary(per_seed_curves(df, metric))``."""
+    return seed_summary(per_seed_curves(df, metric))
 
 
 def _last_fraction(values: pd.Series, iterations: pd.Series, frac: float = 0.2) -> float:
@@ -414,26 +500,58 @@ def _last_fraction(values: pd.Series, iterations: pd.Series, frac: float = 0.2) 
     return float(values[iterations >= cut].mean())
 
 
+def _paper_at(p: pd.DataFrame, iteration: float) -> float:
+    """The paper's curve ``p`` (iteration, mean_return) linearly interpolated at ``iteration``
+    (NaN outside its range or without a curve)."""
+    if not len(p):
+        return math.nan
+    x, y = p["iteration"].to_numpy(float), p["mean_return"].to_numpy(float)
+    order = np.argsort(x)
+    x, y = x[order], y[order]
+    if not x[0] <= iteration <= x[-1]:
+        return math.nan
+    return float(np.interp(iteration, x, y))
+
+
+def _final(c: pd.DataFrame) -> tuple[int, pd.Series, float]:
+    """(last iteration every seed reached, the per-seed values there, mean over the last 20%)."""
+    last = int(c.groupby("seed")["iteration"].max().min())
+    seedwise = c.groupby("iteration")["mean_return"].mean()
+    return last, c[c["iteration"] == last]["mean_return"], _last_fraction(seedwise.reset_index(drop=True),
+                                                                          pd.Series(seedwise.index))
+
+
+def _std(v: pd.Series) -> float:
+    return float(v.std(ddof=1)) if len(v) > 1 else 0.0
+
+
 def final_returns_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> pd.DataFrame:
-    """Final training return per (task, method), ours vs the paper's.
+    """Final training return per (task, method, robots), ours (both protocols) vs the paper's.
 
     ``df``: train rows. Ours = the mean over seeds of the body-mean return at the last iteration
-    every seed reached (± sample std over seeds) and the mean over the last 20% of iterations;
-    paper = its curve at its last iteration (1000) and over its last 20% (800-1000).
+    every seed reached (``iteration``; ± sample std over seeds) and the mean over the last 20% of
+    iterations, deterministic (``ours_final``, ``ours_std``, ``ours_last20``) and stochastic, the
+    paper's protocol (``ours_stoch_final``, ``ours_stoch_std``, ``ours_stoch_last20``; NaN for rows
+    made before it was recorded); paper = its curve at our ``iteration`` (``paper_at_iteration``,
+    interpolated: comparable per iteration at the cpu and paper profiles), at its last iteration
+    (1000, ``paper_final``) and over its last 20% (800-1000, ``paper_last20``).
     """
-    curves = per_seed_curves(df)
+    det, sto = per_seed_curves(df, "deterministic"), per_seed_curves(df, "stochastic")
     if paper is None:
         paper = load_paper_curves("train")
     rows = []
-    for (task, method), c in curves.groupby(["task", "method"], sort=False):
-        last = int(c.groupby("seed")["iteration"].max().min())
-        at = c[c["iteration"] == last]["mean_return"]
-        seedwise = c.groupby("iteration")["mean_return"].mean()
+    for (task, method, robots), c in det.groupby(["task", "method", "robots"], sort=False):
+        last, at, last20 = _final(c)
+        cs = sto[(sto["task"] == task) & (sto["method"] == method) & (sto["robots"] == robots)]
+        s_at = cs[cs["iteration"] == last]["mean_return"]
+        s_last20 = _final(cs)[2] if len(cs) else math.nan
         p = paper[(paper["task"] == task) & (paper["method"] == method)]
         rows.append(dict(
-            task=task, method=method, iteration=last, seeds=int(c["seed"].nunique()),
-            ours_final=float(at.mean()), ours_std=float(at.std(ddof=1)) if len(at) > 1 else 0.0,
-            ours_last20=_last_fraction(seedwise.reset_index(drop=True), pd.Series(seedwise.index)),
+            task=task, method=method, robots=robots, iteration=last, seeds=int(c["seed"].nunique()),
+            ours_final=float(at.mean()), ours_std=_std(at), ours_last20=last20,
+            ours_stoch_final=float(s_at.mean()) if len(s_at) else math.nan,
+            ours_stoch_std=_std(s_at) if len(s_at) else math.nan, ours_stoch_last20=s_last20,
+            paper_at_iteration=_paper_at(p, last),
             paper_final=float(p.loc[p["iteration"].idxmax(), "mean_return"]) if len(p) else math.nan,
             paper_last20=_last_fraction(p["mean_return"].reset_index(drop=True),
                                         p["iteration"].reset_index(drop=True)) if len(p) else math.nan,
@@ -442,24 +560,30 @@ def final_returns_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> 
 
 
 def transfer_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> pd.DataFrame:
-    """Zero-shot (iteration 0) and fine-tuned (last iteration) returns on the unseen bodies, ours vs paper."""
-    curves = per_seed_curves(df)
+    """Zero-shot (iteration 0) and fine-tuned (last iteration) returns on the unseen bodies, ours
+    (deterministic ``ours_*`` and stochastic ``ours_stoch_*``) vs the paper's (its iteration 0, its
+    curve at our last iteration ``paper_at_iteration``, and its iteration 500 ``paper_finetuned``)."""
+    det, sto = per_seed_curves(df, "deterministic"), per_seed_curves(df, "stochastic")
     if paper is None:
         paper = load_paper_curves("finetune")
     rows = []
-    for (task, method), c in curves.groupby(["task", "method"], sort=False):
-        z = c[c["iteration"] == 0]["mean_return"]
+    for (task, method, robots), c in det.groupby(["task", "method", "robots"], sort=False):
+        cs = sto[(sto["task"] == task) & (sto["method"] == method) & (sto["robots"] == robots)]
+        z, zs = c[c["iteration"] == 0]["mean_return"], cs[cs["iteration"] == 0]["mean_return"]
         last = int(c.groupby("seed")["iteration"].max().min())
-        f = c[c["iteration"] == last]["mean_return"]
+        f, fs = c[c["iteration"] == last]["mean_return"], cs[cs["iteration"] == last]["mean_return"]
         p = paper[(paper["task"] == task) & (paper["method"] == method)]
         pz = p[p["iteration"] == 0]["mean_return"]
         rows.append(dict(
-            task=task, method=method, seeds=int(c["seed"].nunique()),
-            ours_zero_shot=float(z.mean()) if len(z) else math.nan,
-            ours_zero_shot_std=float(z.std(ddof=1)) if len(z) > 1 else 0.0,
+            task=task, method=method, robots=robots, seeds=int(c["seed"].nunique()),
+            ours_zero_shot=float(z.mean()) if len(z) else math.nan, ours_zero_shot_std=_std(z),
+            ours_stoch_zero_shot=float(zs.mean()) if len(zs) else math.nan,
+            ours_stoch_zero_shot_std=_std(zs) if len(zs) else math.nan,
             paper_zero_shot=float(pz.iloc[0]) if len(pz) else math.nan,
-            iteration=last, ours_finetuned=float(f.mean()),
-            ours_finetuned_std=float(f.std(ddof=1)) if len(f) > 1 else 0.0,
+            iteration=last, ours_finetuned=float(f.mean()), ours_finetuned_std=_std(f),
+            ours_stoch_finetuned=float(fs.mean()) if len(fs) else math.nan,
+            ours_stoch_finetuned_std=_std(fs) if len(fs) else math.nan,
+            paper_at_iteration=_paper_at(p, last),
             paper_finetuned=float(p.loc[p["iteration"].idxmax(), "mean_return"]) if len(p) else math.nan,
         ))
     return _order(pd.DataFrame(rows))
@@ -633,16 +757,23 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
     for task, ax in by_task.items():
         s_t = summary[summary["task"] == task]
         ours_max = float(s_t["iteration"].max()) if len(s_t) else 0.0
+        sets = sorted(set(s_t["robots"])) if "robots" in s_t.columns else [None]
         for method in methods:
             color = METHOD_COLORS.get(method, None)
-            s = s_t[s_t["method"] == method].sort_values("iteration")
-            if len(s):
+            for k, rset in enumerate(sets):  # one curve per robot set: sets are never averaged together
+                s = s_t[s_t["method"] == method]
+                if rset is not None:
+                    s = s[s["robots"] == rset]
+                s = s.sort_values("iteration")
+                if not len(s):
+                    continue
+                label = METHOD_LABELS.get(method, method) + (f" ({rset} robots)" if len(sets) > 1 else "")
                 x, y, e = s["iteration"].to_numpy(float), s["mean"].to_numpy(float), s["std"].to_numpy(float)
-                (h,) = ax.plot(x, y, color=color, lw=1.8, label=METHOD_LABELS.get(method, method))
+                (h,) = ax.plot(x, y, color=color, lw=1.8, ls=("-", ":", "-.")[k % 3], label=label)
                 ax.fill_between(x, y - e, y + e, color=color, alpha=0.2, lw=0)
                 if mark_zero and (x == 0).any():
                     ax.plot([0], y[x == 0][:1], "o", color=color, ms=5)
-                handles[method] = h
+                handles[(method, rset)] = h
             if paper is not None:
                 p = paper[(paper["task"] == task) & (paper["method"] == method)].sort_values("iteration")
                 if len(p):
@@ -657,7 +788,8 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
     for ax in flat[: len(tasks)]:
         ax.set_ylabel(ylabel)
     from matplotlib.lines import Line2D
-    legend = [handles[m] for m in methods if m in handles]
+    legend = [h for (m, _r), h in sorted(handles.items(), key=lambda kv: (list(methods).index(kv[0][0]),
+                                                                         str(kv[0][1])))]
     legend.append(Line2D([], [], color="0.4", ls="--", alpha=0.6,
                          label="paper" + (" (iterations rescaled to our run)" if paper_x == "scaled" else "")))
     fig.legend(handles=legend, loc="lower center", ncol=len(legend), frameon=False, bbox_to_anchor=(0.5, -0.02))
@@ -667,16 +799,23 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
     return fig
 
 
-def plot_zero_shot(table: pd.DataFrame, tasks: Sequence[str], methods: Sequence[str], title: str = ""):
-    """Bars per task: our zero-shot return (± std over seeds) beside the paper's (faint, hatched)."""
+def plot_zero_shot(table: pd.DataFrame, tasks: Sequence[str], methods: Sequence[str], title: str = "",
+                   metric: str = "deterministic"):
+    """Bars per task: our zero-shot return (± std over seeds) beside the paper's (faint, hatched).
+
+    ``metric``: "deterministic" (``ours_zero_shot``) or "stochastic" (``ours_stoch_zero_shot``,
+    the paper's protocol)."""
+    if metric not in METRICS:
+        raise ValueError(f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
+    pre = "ours_stoch_" if metric == "stochastic" else "ours_"
     plt = _plt()
     fig, ax = plt.subplots(figsize=(max(6.0, 1.8 * len(tasks)), 3.4))
     width = 0.8 / max(1, len(methods))
     for j, method in enumerate(methods):
         color = METHOD_COLORS.get(method)
         rows = [table[(table["task"] == t) & (table["method"] == method)] for t in tasks]
-        ours = [float(r["ours_zero_shot"].iloc[0]) if len(r) else np.nan for r in rows]
-        err = [float(r["ours_zero_shot_std"].iloc[0]) if len(r) else 0.0 for r in rows]
+        ours = [float(r[pre + "zero_shot"].iloc[0]) if len(r) else np.nan for r in rows]
+        err = [float(np.nan_to_num(r[pre + "zero_shot_std"].iloc[0])) if len(r) else 0.0 for r in rows]
         paper = [float(r["paper_zero_shot"].iloc[0]) if len(r) else np.nan for r in rows]
         x = np.arange(len(tasks)) - 0.4 + width * (j + 0.5)
         ax.bar(x - width * 0.2, ours, width * 0.55, yerr=err, color=color, label=METHOD_LABELS.get(method, method),
@@ -685,7 +824,7 @@ def plot_zero_shot(table: pd.DataFrame, tasks: Sequence[str], methods: Sequence[
     ax.axhline(0, color="0.3", lw=0.8)
     ax.set_xticks(np.arange(len(tasks)))
     ax.set_xticklabels(tasks)
-    ax.set_ylabel("zero-shot return (unseen bodies)")
+    ax.set_ylabel(f"zero-shot return, {metric} (unseen bodies)")
     from matplotlib.patches import Patch
     h, _ = ax.get_legend_handles_labels()
     h.append(Patch(facecolor="0.6", alpha=0.3, hatch="//", label="paper (narrow, hatched)"))
@@ -1069,6 +1208,8 @@ def experiment_command(kind: str, params: Params, *, extra: Sequence[str] = ()) 
            "--tasks", *tasks, "--methods", *methods]
     if params.seeds is not None:
         cmd += ["--seeds", *map(str, params.seeds)]
+    if params.robots != "default":
+        cmd += ["--robots", params.robots]
     cmd += ["--results-dir", str(params.results_dir)]
     if params.extra.get("checkpoint_dir"):
         cmd += ["--checkpoint-dir", str(resolve_path(params.extra["checkpoint_dir"]))]
