@@ -7,6 +7,8 @@ WORKERS ?= 2
 THREADS ?= 2
 NB      ?=
 NB_ONLY := $(if $(NB),--only $(NB))
+ROBOTS  ?=
+ROBOTS_OPT := $(if $(ROBOTS),--robots $(ROBOTS))
 export OMP_NUM_THREADS ?= $(THREADS)
 export HMLIB_THREADS ?= $(THREADS)
 
@@ -15,7 +17,8 @@ export HMLIB_THREADS ?= $(THREADS)
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
-	@echo "  variables: PROFILE=$(PROFILE) (smoke|cpu|paper)  WORKERS=$(WORKERS)  THREADS=$(THREADS)  NB=(one notebook, e.g. 01)"
+	@echo "  variables: PROFILE=$(PROFILE) (smoke|quick|cpu|paper; cpu = the paper's iteration, 100 iterations; quick = reduced)"
+	@echo "             WORKERS=$(WORKERS)  THREADS=$(THREADS)  NB=(one notebook, e.g. 01)  ROBOTS=(paper|hmlib; default: paper where the task has it)"
 
 $(VENV)/.installed: environment.txt
 	$(PYTHON) -m venv $(VENV)
@@ -34,11 +37,11 @@ smoke: setup ## the whole chain at the smoke profile (minutes)
 	$(MAKE) reproduce PROFILE=smoke
 
 reproduce: setup ## run the experiments at PROFILE, then every notebook (resumable: rerun to continue)
-	$(PY) -m hmlib sweep --profile $(PROFILE) --workers $(WORKERS)
-	$(PY) -m hmlib notebooks --profile $(PROFILE) --run $(NB_ONLY)
+	$(PY) -m hmlib sweep --profile $(PROFILE) --workers $(WORKERS) $(ROBOTS_OPT)
+	$(PY) -m hmlib notebooks --profile $(PROFILE) --run $(NB_ONLY) $(ROBOTS_OPT)
 
 figures: setup ## regenerate every figure from results/ only (no training); NB=01 for one notebook
-	$(PY) -m hmlib notebooks --profile $(PROFILE) $(NB_ONLY)
+	$(PY) -m hmlib notebooks --profile $(PROFILE) $(NB_ONLY) $(ROBOTS_OPT)
 
 clean: ## remove caches (keeps results/, figures/, executed notebooks and checkpoints/)
 	rm -rf .pytest_cache

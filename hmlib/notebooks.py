@@ -48,7 +48,7 @@ def select(names: Sequence[str] | None, notebook_dir: str | Path = NOTEBOOK_DIR)
 
 COMMON_PARAMETERS = frozenset({"profile", "tasks", "methods", "seeds", "results_dir", "figures_dir", "run"})
 #: passed by the command line to the notebooks that take them, silently left out for the others
-OPTIONAL_PARAMETERS = frozenset({"checkpoint_dir"})
+OPTIONAL_PARAMETERS = frozenset({"checkpoint_dir", "robots", "metric"})
 
 
 def notebook_parameters(notebook: str | Path) -> dict[str, Any]:
@@ -132,6 +132,10 @@ def _error_text(exc: BaseException) -> str:
 def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--profile", default="cpu", help="results profile to plot (and run with --run); default cpu")
     parser.add_argument("--run", action="store_true", help="run missing experiments before plotting (resumable)")
+    parser.add_argument("--robots", default=None, choices=["default", "paper", "hmlib"],
+                        help="robot set to plot (default: each task's default, paper where it has one)")
+    parser.add_argument("--metric", default=None, choices=["stochastic", "deterministic"],
+                        help="evaluation the curves show (default stochastic: the paper's protocol)")
     parser.add_argument("--only", action="append", metavar="NAME",
                         help="run only this notebook (00, 01_training_curves, training_curves; repeatable)")
     parser.add_argument("--tasks", nargs="+", metavar="TASK", help="tasks (default: all five)")
@@ -174,9 +178,10 @@ def run(args: argparse.Namespace) -> int:
     params: dict[str, Any] = dict(profile=args.profile, run=bool(args.run),
                                   results_dir=str(_abs(args.results_dir)), figures_dir=str(_abs(args.figures_dir)),
                                   checkpoint_dir=str(_abs(args.checkpoint_dir)))
-    for key in ("tasks", "methods", "seeds"):
-        if getattr(args, key) is not None:
-            params[key] = list(getattr(args, key))
+    for key in ("tasks", "methods", "seeds", "robots", "metric"):
+        if getattr(args, key, None) is not None:
+            value = getattr(args, key)
+            params[key] = value if isinstance(value, str) else list(value)
     params.update(extra)
     out_dir = _abs(args.output_dir)
     failed = []

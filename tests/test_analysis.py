@@ -26,11 +26,13 @@ def params(tmp_path):
 
 
 def _rows(task="Walker-v0", method="hm-d", seed=0, iters=(0, 1), bodies=2, ret=lambda it, b: it + b,
-          profile="smoke", kind="train"):
+          profile="smoke", kind="train", robots="paper"):
+    """Rows of one run; ``robots=None``: a file from before the robots column (no stochastic either)."""
     phase, split = A.KINDS[kind]
-    return pd.DataFrame([dict(task=task, method=method, seed=seed, profile=profile, phase=phase, iteration=it,
-                              env_steps=10 * it, body=b, split=split, eval_return=float(ret(it, b)), wall_s=0.0,
-                              version="test") for it in iters for b in range(bodies)])
+    df = pd.DataFrame([dict(task=task, method=method, seed=seed, profile=profile, phase=phase, iteration=it,
+                            env_steps=10 * it, body=b, split=split, eval_return=float(ret(it, b)), wall_s=0.0,
+                            version="test") for it in iters for b in range(bodies)])
+    return df if robots is None else df.assign(robots=robots)
 
 
 def _write(root: Path, df: pd.DataFrame, kind="train"):
@@ -56,7 +58,12 @@ def test_check_params_defaults_and_normalisation(tmp_path):
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    (dict(profile="fast"), "unknown profile 'fast'; known profiles: smoke, cpu, paper"),
+    (dict(profile="fast"), "unknown profile 'fast'; known profiles: smoke, quick, cpu, paper"),
+    (dict(profile="cpu+nope=1"), "unknown PPOConfig field 'nope'"),
+    (dict(metric="median"), "unknown metric 'median'; known: stochastic, deterministic"),
+    (dict(robots="ours"), "unknown robots 'ours'"),
+    (dict(robots="paper", tasks=["Walker-v0", "Catcher-v0"]),
+     "Catcher-v0 has no paper robot set; the tasks that have one: Walker-v0, Pusher-v0, Carrier-v0"),
     (dict(tasks=["Walker-v0", "Jumper-v0"]), "unknown task 'Jumper-v0'; known tasks: Walker-v0"),
     (dict(methods=["hm-x"]), "unknown method 'hm-x'"),
     (dict(tasks=[]), "no task given"),
@@ -108,6 +115,45 @@ def test_missing_runs_and_profile_filter(tmp_path):
     with pytest.raises(ValueError, match=r"no train results of profile 'paper'.*profile\(s\) \['cpu', 'smoke'\]"):
         A.load_results(p2, "train")
     assert A.load_results(p2, "train", require=False).empty
+
+
+def test_old_files_without_robots_or_stochastic_read_as_hmlib_and_nan(tmp_path, capsys):
+    root = tmp_path / "res"
+    _write(root, _rows(robots=None))                        # old columns only
+    assert "robots" not in _rows(robots=None).columns
+    df = A.read_results(root, "train", ["Walker-v0"], ["hm-d"])
+    assert set(df["robots"]) == {"hmlib"} and df["eval_return_stochastic"].isna().all()
+    # Walker's default set is the paper's: the old rows are not mixed in; robots="hmlib" shows them
+    p = A.check_params("smoke", ["Walker-v0"], ["hm-d"], None, root, tmp_path / "f")
+    with pytest.raises(ValueError, match=r"robots \(Walker-v0: paper\).*robots \['hmlib'\]"):
+        A.load_results(p, "train")
+    p = A.check_params("smoke", ["Walker-v0"], ["hm-d"], None, root, tmp_path / "f", robots="hmlib")
+    assert len(A.load_results(p, "train")) == 4
+    assert "no eval_return_stochastic" in capsys.readouterr().out     # says so where it matters
+    assert A.per_seed_curves(A.load_results(p, "train"), "stochastic").empty
+    t = A.final_returns_table(A.load_results(p, "train")).iloc[0]
+    assert np.isfinite(t["ours_final"]) and np.isnan(t["ours_stoch_final"])
+
+
+def test_robot_sets_are_never_averaged_together(tmp_path):
+    a = _rows(ret=lambda it, b: 1.0, robots="paper").assign(eval_return_stochastic=2.0)
+    b = _rows(ret=lambda it, b: 5.0, robots="hmlib").assign(eval_return_stochastic=6.0)
+    df = A.validate_results(pd.concat([a, b], ignore_index=True), "train")
+    assert len(df) == 8                                      # same (profile, iteration, body): both kept
+    s = A.aggregate(df)
+    assert sorted(s.groupby("robots")["mean"].first().items()) == [("hmlib", 5.0), ("paper", 1.0)]
+    assert sorted(A.aggregate(df, "stochastic").groupby("robots")["mean"].first().tolist()) == [2.0, 6.0]
+    t = A.final_returns_table(df).set_index("robots")
+    assert t.loc["paper", "ours_final"] == 1.0 and t.loc["hmlib", "ours_stoch_final"] == 6.0
+    root = tmp_path / "res"
+    _write(root, df)
+    p = A.check_params("smoke", ["Walker-v0"], ["hm-d"], None, root, tmp_path / "f")  # default: paper
+    assert set(A.load_results(p, "train")["robots"]) == {"paper"}
+    fig = A.plot_curves(s, None, ["Walker-v0"], ["hm-d"])
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert "HM-D (paper robots)" in labels and "HM-D (hmlib robots)" in labels
+    with pytest.raises(ValueError, match="unknown robot set"):
+        A.validate_results(a.assign(robots="mine"), "train")
 
 
 def test_duplicate_evaluations_keep_the_last(tmp_path):
@@ -173,6 +219,13 @@ def test_final_returns_table_ours_vs_paper():
     assert row["ours_final"] == pytest.approx((1.5 + 2.5) / 2)
     assert row["paper_final"] == pytest.approx(9.74)
     assert row["paper_last20"] == pytest.approx(9.92, abs=0.01)  # original-code.md §5.1: mean 800-1000
+    assert np.isnan(row["ours_stoch_final"])                      # no stochastic column in these rows
+    # the paper's curve at our iteration (interpolated), for per-iteration comparisons
+    pc = A.load_paper_curves("train")
+    w = pc[(pc.task == "Walker-v0") & (pc.method == "hm-d")]
+    assert row["paper_at_iteration"] == pytest.approx(np.interp(1, w.iteration, w.mean_return))
+    both = A.final_returns_table(df.assign(eval_return_stochastic=df["eval_return"] + 10)).iloc[0]
+    assert both["ours_stoch_final"] == pytest.approx(row["ours_final"] + 10)
 
 
 def test_transfer_table_zero_shot_is_iteration_zero():
@@ -182,6 +235,8 @@ def test_transfer_table_zero_shot_is_iteration_zero():
     assert t["ours_zero_shot"] == pytest.approx(1.0)  # mean of 0.5 and 1.5
     assert t["ours_finetuned"] == pytest.approx(3.0) and t["iteration"] == 2
     assert t["paper_zero_shot"] == pytest.approx(4.40) and t["paper_finetuned"] == pytest.approx(10.00)
+    s = A.transfer_table(df.assign(eval_return_stochastic=df["eval_return"] - 1)).iloc[0]
+    assert s["ours_stoch_zero_shot"] == pytest.approx(0.0) and s["ours_stoch_finetuned"] == pytest.approx(2.0)
 
 
 def test_tables_are_saved(tmp_path, params):
@@ -299,8 +354,14 @@ def test_experiment_command_parses_with_the_sweep(params):
     out = subprocess.run(cmd + ["--dry-run", "--checkpoint-dir", str(params.figures_dir / "ck")],
                          capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
-    assert "hmlib train --task Walker-v0 --method hm-d --seed 0 --profile smoke" in out.stdout
+    assert "hmlib train --task Walker-v0 --method hm-d --seed 0 --robots paper --profile smoke" in out.stdout
     assert "hmlib transfer --task Walker-v0" in out.stdout
+    cmd = A.experiment_command("train", A.Params("smoke", ("Walker-v0",), ("hm-d",), (0,), params.results_dir,
+                                                 params.figures_dir, True, robots="hmlib"))
+    assert cmd[cmd.index("--robots") + 1] == "hmlib"
+    out = subprocess.run(cmd + ["--dry-run", "--checkpoint-dir", str(params.figures_dir / "ck")],
+                         capture_output=True, text=True)
+    assert "--seed 0 --robots hmlib --profile smoke" in out.stdout, out.stderr
 
 
 # ----------------------------------------------------------------------------- render

@@ -23,12 +23,12 @@ from typing import Any
 import numpy as np
 
 import hmlib
-from hmlib.config import PROFILES, get_profile, threads_from_env
+from hmlib.config import get_profile, threads_from_env
 
 
 def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--method", default="hm-d", choices=list(hmlib.METHODS) + ["hm-nd"])
-    parser.add_argument("--profile", default="cpu", choices=list(PROFILES))
+    parser.add_argument("--profile", default="cpu", help="profile (smoke, quick, cpu, paper; may carry overrides)")
     parser.add_argument("--task", default="Walker-v0", choices=list(hmlib.TASKS))
     parser.add_argument("--iterations", type=int, default=1, help="timed PPO iterations (default 1)")
     parser.add_argument("--threads", type=int, default=None, help="torch/Taichi threads (default HMLIB_THREADS or 2)")
