@@ -121,8 +121,8 @@ class ObsNormalizer:
         return len(self.body_nodes)
 
     def for_new_bodies(self, n_bodies: int) -> "ObsNormalizer":
-        """A copy for another set of bodies: the shared statistics kept, per-body ones (node_stats
-        "body") fresh for ``n_bodies`` bodies, to be filled by :func:`gather_obs_stats`."""
+        """A copy for another set of bodies: per-body statistics (node_stats "body") fresh for
+        ``n_bodies`` bodies, to be filled by :func:`gather_obs_stats`; everything else copied."""
         other = ObsNormalizer(self.global_dim, self.clip, self.eps, self.enabled, node_stats=self.node_stats,
                               n_bodies=n_bodies if self.node_stats == "body" else None)
         state = self.state_dict()
@@ -145,16 +145,17 @@ class ObsNormalizer:
         if not self.enabled:
             return
         nodes = np.asarray(nodes)
+        if self.node_stats == "body":  # only the per-body statistics (the shared ones are not used)
+            bi = self._bodies(body_index, nodes.shape[0])
+            for b in np.unique(bi):  # a body's empty cells are always empty: their moments stay unused
+                self.body_nodes[b].update(nodes[bi == b])
+                self.body_globals[b].update(np.asarray(globals_)[bi == b])
+            return
         mask = np.asarray(cell_mask, dtype=bool)
         self.nodes.update(nodes[mask])  # [M, 8]
         for c, rms in enumerate(self.cells):
             rms.update(nodes[mask[:, c], c])
         self.globals.update(np.asarray(globals_))
-        if self.node_stats == "body":
-            bi = self._bodies(body_index, nodes.shape[0])
-            for b in np.unique(bi):  # a body's empty cells are always empty: their moments stay unused
-                self.body_nodes[b].update(nodes[bi == b])
-                self.body_globals[b].update(np.asarray(globals_)[bi == b])
 
     def _node_moments(self) -> tuple[np.ndarray, np.ndarray]:
         if self.node_stats == "cell":  # [25, 8]

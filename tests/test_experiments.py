@@ -39,7 +39,13 @@ def _rows(path: Path) -> list[dict]:
 @pytest.mark.parametrize("args, needle", [
     (["train", "--task", "Jumper-v0", "--method", "hm-d"], "invalid choice"),
     (["train", "--task", "Walker-v0", "--method", "mlp"], "invalid choice"),
-    (["train", "--task", "Walker-v0", "--method", "hm-d", "--profile", "huge"], "invalid choice"),
+    (["train", "--task", "Walker-v0", "--method", "hm-d", "--profile", "huge"], "unknown profile 'huge'"),
+    (["train", "--task", "Catcher-v0", "--method", "hm-d", "--robots", "paper"],
+     "Catcher-v0 has no paper robot set; the tasks that have one: Walker-v0, Pusher-v0, Carrier-v0"),
+    (["train", "--task", "Walker-v0", "--method", "hm-d", "--set", "lrate=1"],
+     "unknown PPOConfig field 'lrate' in override 'lrate=1'; fields: n_envs"),
+    (["train", "--task", "Walker-v0", "--method", "hm-d", "--set", "lr=fast"], "PPOConfig.lr takes a float"),
+    (["sweep", "--tasks", "UpStepper-v0", "--robots", "paper"], "UpStepper-v0 has no paper robot set"),
     (["train", "--task", "Walker-v0", "--method", "hm-d", "--seed", "-1"], "must be >= 0"),
     (["sweep", "--tasks", "Walker-v0", "Nope-v0"], "invalid choice"),
 ])
@@ -118,11 +124,17 @@ def test_smoke_train_rows(smoke_run):
     for r in rows:
         assert int(r["env_steps"]) == int(r["iteration"]) * batch
         assert np.isfinite(float(r["eval_return"])) and float(r["wall_s"]) >= 0
-    ck = tmp / "ck" / "smoke" / "Pusher-v0" / "hm-d" / "seed0"
+    assert {r["robots"] for r in rows} == {"paper"}  # Pusher-v0's default: the paper's robots
+    stoch = np.array([float(r["eval_return_stochastic"]) for r in rows])
+    det = np.array([float(r["eval_return"]) for r in rows])
+    assert np.isfinite(stoch).all() and not np.allclose(stoch, det)  # sampled actions: another return
+    ck = tmp / "ck" / "smoke" / "paper" / "Pusher-v0" / "hm-d" / "seed0"
+    assert ck == ex.checkpoint_path(tmp / "ck", "smoke", "Pusher-v0", "hm-d", 0)
     assert (ck / "latest.pt").exists() and (ck / "best.pt").exists()
     state = ex.load_checkpoint(ck / "latest.pt")  # weights_only=True
     assert state["complete"] and state["iteration"] == SMOKE.iterations
     assert state["task"] == "Pusher-v0" and state["method"] == "hm-d" and state["profile"] == "smoke"
+    assert state["robots"] == "paper"
 
 
 def test_smoke_transfer_rows(smoke_run):
@@ -139,7 +151,7 @@ def test_smoke_transfer_rows(smoke_run):
 
 def test_zero_shot_uses_frozen_training_statistics(smoke_run):
     tmp, _, _, _ = smoke_run
-    ck = tmp / "ck" / "smoke" / "Pusher-v0" / "hm-d" / "seed0"
+    ck = ex.checkpoint_path(tmp / "ck", "smoke", "Pusher-v0", "hm-d", 0)
     trained = ex.load_checkpoint(ck / "latest.pt")["trainer"]["obs_norm"]
     tuned = ex.load_checkpoint(ck / "finetune_latest.pt")["trainer"]["obs_norm"]
     assert np.array_equal(trained["nodes"]["mean"].numpy(), tuned["nodes"]["mean"].numpy())
@@ -175,13 +187,154 @@ def test_complete_run_is_skipped_and_mismatch_refused(smoke_run, tmp_path):
     with pytest.raises(ValueError, match="does not belong to this run.*iterations"):
         ex.train("Pusher-v0", "hm-d", 0, resume=True, iterations=SMOKE.iterations + 2, **kw)
     # a checkpoint of another method placed where hm-n's would be
-    src = tmp / "ck" / "smoke" / "Pusher-v0" / "hm-d" / "seed0"
-    dst = tmp_path / "ck" / "smoke" / "Pusher-v0" / "hm-n" / "seed0"
+    src = ex.checkpoint_path(tmp / "ck", "smoke", "Pusher-v0", "hm-d", 0)
+    dst = ex.checkpoint_path(tmp_path / "ck", "smoke", "Pusher-v0", "hm-n", 0)
     shutil.copytree(src, dst)
     (dst / "train.json").unlink()
     with pytest.raises(ValueError, match="method: checkpoint has 'hm-d'"):
         ex.train("Pusher-v0", "hm-n", 0, resume=True, profile="smoke", results_dir=tmp_path / "results",
                  checkpoint_dir=tmp_path / "ck", threads=1, progress=False)
+
+
+def test_stochastic_evaluation_leaves_the_training_rows_and_others_rows_alone(smoke_run, tmp_path):
+    """A run without the stochastic evaluation has the same deterministic rows (the evaluation never
+    touches the training RNG), is written under its own profile name, and keeps the other rows."""
+    tmp, train_csv, _, _ = smoke_run
+    res = tmp_path / "results"
+    mine = ex.result_path(res, "train", "Pusher-v0", "hm-d", 0)
+    mine.parent.mkdir(parents=True)
+    shutil.copy(train_csv, mine)
+    kw = dict(profile="smoke", results_dir=res, checkpoint_dir=tmp_path / "ck", threads=1, progress=False)
+    ex.train("Pusher-v0", "hm-d", 0, overrides=["eval_stochastic=false"], **kw)
+    rows = _rows(mine)
+    base = [r for r in rows if r["profile"] == "smoke"]
+    off = [r for r in rows if r["profile"] == "smoke+eval_stochastic=False"]
+    assert base == _rows(train_csv)                                 # the other run's rows kept as they were
+    assert len(off) == len(base) and all(r["eval_return_stochastic"] == "" for r in off)
+    assert [r["eval_return"] for r in off] == [r["eval_return"] for r in base]
+    ck = ex.checkpoint_path(tmp_path / "ck", "smoke+eval_stochastic=False", "Pusher-v0", "hm-d", 0)
+    assert (ck / "latest.pt").exists()
+    # a resumed run refuses a checkpoint made with other overrides (copied where it would look)
+    other = ex.checkpoint_path(tmp_path / "ck", "smoke+lr=0.001", "Pusher-v0", "hm-d", 0)
+    shutil.copytree(ck, other)
+    (other / "train.json").unlink()
+    with pytest.raises(ValueError, match=r"profile: checkpoint has 'smoke\+eval_stochastic=False', this run wants "
+                                         r"'smoke\+lr=0.001'.*config differs in .*lr"):
+        ex.train("Pusher-v0", "hm-d", 0, resume=True, overrides=["lr=1e-3"], **kw)
+
+
+def test_stochastic_evaluation_is_repeatable_and_seeded_apart():
+    import torch
+
+    from hmlib.models import build
+
+    bodies = ex.robot_bodies("Walker-v0", "train", 2)
+    ev = ex._make_evaluator("Walker-v0", bodies, SMOKE, 1, "cpu")
+    torch.manual_seed(0)
+    model = build("hm-d", ev.env.global_dim)
+    from hmlib.ppo import ObsNormalizer
+
+    norm = ObsNormalizer(ev.env.global_dim)
+    rng = torch.get_rng_state()
+    a = ev.evaluate(model, norm, stochastic=True, iteration=4)
+    assert torch.equal(torch.get_rng_state(), rng)                  # the training stream is not touched
+    b = ev.evaluate(model, norm, stochastic=True, iteration=4)
+    c = ev.evaluate(model, norm, stochastic=True, iteration=6)
+    d = ev.evaluate(model, norm)
+    assert a.shape == (2, 1) and np.array_equal(a, b)                # same seed + iteration: same returns
+    assert not np.allclose(a, c) and not np.allclose(a, d)          # other noise; not the mean action
+    assert np.array_equal(d, ev.evaluate(model, norm))
+    # the sampled action is the policy's own sampling (act with the same generator)
+    from hmlib.ppo import sampled_action
+
+    obs = ev.env.reset(seed=1)
+    n, g = norm.normalize(obs.nodes, obs.globals, ev.cell_mask)
+    graph = model.graphs(bodies)[torch.as_tensor(ev.body_index)]
+    x = sampled_action(model, n, g, graph, torch.Generator().manual_seed(3))
+    y = model.act(n, g, graph, generator=torch.Generator().manual_seed(3))[0]
+    assert torch.allclose(x, y)
+    ex._close(ev.env)
+
+
+def test_robot_sets_are_recorded_and_kept_apart(smoke_run, tmp_path):
+    tmp, train_csv, _, _ = smoke_run
+    res = tmp_path / "results"
+    mine = ex.result_path(res, "train", "Pusher-v0", "hm-d", 0)
+    mine.parent.mkdir(parents=True)
+    shutil.copy(train_csv, mine)
+    kw = dict(profile="smoke", results_dir=res, checkpoint_dir=tmp_path / "ck", threads=1, progress=False)
+    ex.train("Pusher-v0", "hm-d", 0, robots="hmlib", iterations=2, **kw)
+    rows = _rows(mine)
+    assert [r for r in rows if r["robots"] == "paper"] == _rows(train_csv)
+    ours = [r for r in rows if r["robots"] == "hmlib"]
+    assert len(ours) == 2 * SMOKE.n_train_bodies and {r["profile"] for r in ours} == {"smoke"}
+    ck = ex.checkpoint_path(tmp_path / "ck", "smoke", "Pusher-v0", "hm-d", 0, "hmlib")
+    assert ck.parts[-4] == "hmlib" and ex.load_checkpoint(ck / "latest.pt")["robots"] == "hmlib"
+    assert ex.robot_bodies("Pusher-v0", "train", 3, "hmlib")[0].tolist() != ex.robot_bodies("Pusher-v0", "train", 3)[0].tolist()
+    # the paper-set checkpoint placed where the hmlib run looks: refused, naming the difference
+    shutil.rmtree(ck)
+    shutil.copytree(ex.checkpoint_path(tmp / "ck", "smoke", "Pusher-v0", "hm-d", 0), ck)
+    (ck / "train.json").unlink()
+    with pytest.raises(ValueError, match="robots: checkpoint has 'paper', this run wants 'hmlib'"):
+        ex.train("Pusher-v0", "hm-d", 0, robots="hmlib", resume=True, **kw)
+    with pytest.raises(ValueError, match="Catcher-v0 has no paper robot set"):
+        ex.train("Catcher-v0", "hm-d", 0, robots="paper", **kw)
+
+
+def test_old_results_file_is_upgraded_when_a_run_appends(tmp_path):
+    p = tmp_path / "seed0.csv"
+    p.write_text("task,method,seed,profile,phase,iteration,env_steps,body,split,eval_return,wall_s,version\n"
+                 "Walker-v0,hm-d,0,quick,train,0,0,0,train,0.5,1.0,0.1.0\n")
+    row = dict(task="Walker-v0", method="hm-d", seed=0, profile="cpu", robots="paper", phase="train", iteration=0,
+               env_steps=0, body=0, split="train", eval_return="0.25", eval_return_stochastic="0.75", wall_s=1,
+               version="x")
+    ex._append_rows(p, [row], ex.RESULT_COLUMNS)
+    rows = _rows(p)
+    assert tuple(rows[0]) == ex.RESULT_COLUMNS and len(rows) == 2
+    assert (rows[0]["robots"], rows[0]["eval_return_stochastic"], rows[0]["eval_return"]) == ("hmlib", "", "0.5")
+    ex._keep_rows(p, "cpu", "hmlib", -1)                            # another set's rows: untouched
+    assert len(_rows(p)) == 2
+    ex._keep_rows(p, "cpu", "paper", -1)
+    assert [r["profile"] for r in _rows(p)] == ["quick"]
+
+
+def test_body_statistics_for_unseen_bodies_come_from_the_frozen_policy(tmp_path):
+    import torch
+
+    from hmlib.models import build
+    from hmlib.ppo import ObsNormalizer, gather_obs_stats
+
+    kw = dict(profile="smoke", results_dir=tmp_path / "results", checkpoint_dir=tmp_path / "ck", threads=1,
+              progress=False, overrides=["node_stats=body"])
+    ex.train("Walker-v0", "hm-d", 0, iterations=2, **kw)
+    out = ex.transfer("Walker-v0", "hm-d", 0, iterations=2, **kw)
+    rows = _rows(out)
+    assert {r["profile"] for r in rows} == {"smoke+node_stats=body"} and len(rows) == 2 * SMOKE.n_unseen_bodies
+    ck = ex.checkpoint_path(tmp_path / "ck", "smoke+node_stats=body", "Walker-v0", "hm-d", 0)
+    trained, tuned = (ex.load_checkpoint(ck / f)["trainer"] for f in ("latest.pt", "finetune_latest.pt"))
+    assert len(trained["obs_norm"]["body_nodes"]) == SMOKE.n_train_bodies
+    assert len(tuned["obs_norm"]["body_nodes"]) == SMOKE.n_unseen_bodies          # the unseen bodies' own
+    # fine-tuning keeps updating the unseen bodies' own statistics (gathered: 1 rollout; + 2 iterations)
+    steps = SMOKE.ppo.n_steps * SMOKE.ppo.n_envs
+    assert tuned["obs_norm"]["body_nodes"][0]["count"] == pytest.approx(3 * steps, abs=1e-3)
+    # gathering statistics changes neither the weights nor the global RNG, and fills every body's
+    bodies = ex.robot_bodies("Walker-v0", "unseen", 2)
+    env = ex.make_vecenv("Walker-v0", bodies, 2, 0, 1)
+    model = build("hm-d", env.global_dim)
+    model.load_state_dict(trained["model"])
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    norm = ObsNormalizer(env.global_dim)
+    norm.load_state_dict(trained["obs_norm"])
+    norm = norm.for_new_bodies(2)
+    rng = torch.get_rng_state()
+    n = gather_obs_stats(env, model, norm, bodies, 8, seed=5)
+    assert n == 8 * 4 and torch.equal(torch.get_rng_state(), rng)
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+    assert all(r.count > 15 for r in norm.body_nodes)                              # 2 envs x 8 steps each
+    again = norm.for_new_bodies(2)
+    gather_obs_stats(env, model, again, bodies, 8, seed=5)
+    assert np.array_equal(again.body_nodes[1].mean, norm.body_nodes[1].mean)       # repeatable
+    ex._close(env)
 
 
 # ----------------------------------------------------------------------------- resume after SIGKILL
@@ -252,7 +405,7 @@ def test_short_walker_run_learns():
     iterations = 20
     set_threads(1)
     torch.manual_seed(0)
-    bodies = ex.robot_bodies("Walker-v0", "train", 2)
+    bodies = ex.robot_bodies("Walker-v0", "train", 2, robots="hmlib")  # the set it was measured on
     cfg = PPOConfig(n_envs=16, n_steps=64, n_epochs=4, minibatch_size=128, lr=3e-4, clip_coef=0.2)
     env = VecEnv("Walker-v0", bodies, copies=cfg.n_envs, seed=0, threads=1)
     model = build("hm-d", env.global_dim)

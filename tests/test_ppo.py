@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from hmlib.config import PROFILES, PPOConfig, get_profile, threads_from_env
+from hmlib.config import PROFILES, PPOConfig, get_profile, parse_overrides, profile_with_overrides, threads_from_env
 from hmlib.ppo import ObsNormalizer, RewardScaler, RunningMeanStd, compute_gae, policy_loss, value_loss
 
 
@@ -181,7 +181,7 @@ def test_reward_scaler_disabled_passes_rewards_through():
 
 
 def test_profiles_and_validation():
-    assert set(PROFILES) == {"smoke", "cpu", "paper"}
+    assert set(PROFILES) == {"smoke", "quick", "cpu", "paper"}
     p = get_profile("paper")
     assert (p.n_train_bodies, p.ppo.n_envs, p.ppo.n_steps, p.ppo.n_epochs, p.ppo.minibatch_size) == (15, 16, 128, 4, 170)
     assert (p.ppo.lr, p.ppo.clip_coef, p.iterations, p.eval_interval, len(p.seeds), p.finetune_iterations) == \
@@ -227,4 +227,98 @@ def test_obs_normalizer_cell_mode_removes_each_slot_offset():
     other.load_state_dict(cell.state_dict())
     assert torch.equal(other.normalize(nodes, glob, mask)[0], nc)
     with pytest.raises(ValueError, match="node_stats"):
+        ObsNormalizer(2, node_stats="bodies")
+    with pytest.raises(ValueError, match="n_bodies"):
         ObsNormalizer(2, node_stats="body")
+
+
+def test_cpu_is_the_papers_iteration_and_quick_the_former_cpu():
+    cpu, paper, quick = get_profile("cpu"), get_profile("paper"), get_profile("quick")
+    assert cpu.ppo == paper.ppo                                   # every PPO setting as the paper
+    assert (cpu.ppo.n_envs, cpu.ppo.n_steps, cpu.ppo.n_epochs, cpu.ppo.minibatch_size, cpu.ppo.lr,
+            cpu.ppo.clip_coef) == (16, 128, 4, 170, 1e-4, 0.1)
+    assert (cpu.n_train_bodies, cpu.n_unseen_bodies, cpu.iterations, cpu.eval_interval,
+            cpu.finetune_iterations, cpu.seeds) == (15, 10, 100, 10, 50, (0,))
+    q = quick.ppo                                                 # the reduced settings of the old cpu
+    assert (q.n_envs, q.n_steps, q.n_epochs, q.minibatch_size, q.lr, q.clip_coef) == (2, 128, 2, 256, 3e-4, 0.2)
+    assert (quick.iterations, quick.eval_interval, quick.finetune_iterations, quick.seeds,
+            quick.catcher_eval_episodes) == (70, 10, 35, (0,), 2)
+    assert cpu.ppo.node_stats == paper.ppo.node_stats == "kind"   # the default normalisation is unchanged
+
+
+def test_ppo_overrides_parse_by_type_and_name_the_profile():
+    o = parse_overrides(["node_stats=body", "lr=3e-4", "norm_reward=false", "target_kl=None", "n_epochs=2"])
+    assert o == {"node_stats": "body", "lr": 3e-4, "norm_reward": False, "target_kl": None, "n_epochs": 2}
+    assert isinstance(o["lr"], float) and isinstance(o["n_epochs"], int)
+    p = profile_with_overrides("cpu", o)
+    assert p.name == "cpu+lr=0.0003+n_epochs=2+node_stats=body+norm_reward=False"
+    assert (p.ppo.node_stats, p.ppo.lr, p.ppo.norm_reward, p.ppo.n_epochs) == ("body", 3e-4, False, 2)
+    assert p.iterations == 100 and p.ppo.n_envs == 16             # the rest is cpu's
+    assert get_profile(p.name) == p                               # the name alone identifies the run
+    assert get_profile("cpu+lr=3e-4").name == "cpu+lr=0.0003"     # canonical spelling
+    assert profile_with_overrides("cpu", {"lr": 1e-4}).name == "cpu"  # equal to the base: no suffix
+    for name in ("bootstrap_truncation", "norm_reward", "eval_select", "eval_stochastic", "node_stats"):
+        assert name in PPOConfig.__dataclass_fields__             # each ablation is one flag
+    with pytest.raises(ValueError, match=r"unknown PPOConfig field 'lrate'.*fields: n_envs, n_steps"):
+        parse_overrides(["lrate=1"])
+    with pytest.raises(ValueError, match="takes a float"):
+        parse_overrides(["lr=fast"])
+    with pytest.raises(ValueError, match="takes a bool"):
+        parse_overrides(["norm_reward=maybe"])
+    with pytest.raises(ValueError, match="field=value"):
+        parse_overrides(["node_stats"])
+    with pytest.raises(ValueError, match="node_stats must be one of kind, cell, body"):
+        get_profile("cpu+node_stats=robot")
+    with pytest.raises(ValueError, match="needs eval_stochastic"):
+        get_profile("cpu+eval_select=stochastic+eval_stochastic=False")
+
+
+def _body_case(seed: int = 3):
+    """3 envs of 2 bodies (env 2 runs body 0 again), different offsets per body and cell."""
+    rng = np.random.default_rng(seed)
+    masks = np.ones((2, 25), dtype=bool)
+    masks[1, 20:] = False
+    body_index = np.array([0, 1, 0])
+    mask = masks[body_index]
+    offset = np.stack([np.linspace(-1, 1, 25), np.linspace(3, 5, 25)])[:, :, None]   # [2 bodies, 25, 1]
+    nodes = (offset[body_index][None] + 0.1 * rng.normal(size=(200, 3, 25, 8))) * mask[None, ..., None]
+    glob = np.array([[0.0, 10.0], [5.0, -10.0], [0.0, 10.0]])[None] + rng.normal(size=(200, 3, 2))
+    return body_index, mask, nodes, glob
+
+
+def test_obs_normalizer_body_mode_keeps_statistics_per_body():
+    body_index, mask, nodes, glob = _body_case()
+    norm = ObsNormalizer(2, node_stats="body", n_bodies=2)
+    for t in range(200):
+        norm.update(nodes[t], glob[t], mask, body_index)
+    assert norm.n_bodies == 2 and norm.body_nodes[0].mean.shape == (25, 8)
+    # body 0's statistics are those of envs 0 and 2 only, per (cell, feature); globals per body
+    assert np.allclose(norm.body_nodes[0].mean, nodes[:, [0, 2]].reshape(-1, 25, 8).mean(0), atol=1e-3)
+    assert np.allclose(norm.body_globals[1].mean, glob[:, 1].mean(0), atol=1e-3)
+    n, g = norm.normalize(nodes[-1], glob[-1], mask, body_index)
+    assert torch.all(n[torch.from_numpy(~mask)] == 0)
+    out = np.stack([norm.normalize(nodes[t], glob[t], mask, body_index)[0].numpy() for t in range(200)])
+    for envs in ([0, 2], [1]):                                    # each body, each live slot ~ N(0, 1)
+        x = out[:, envs].reshape(-1, 25, 8)
+        live = mask[envs[0]]
+        assert np.abs(x[:, live].mean(0)).max() < 0.05 and np.allclose(x[:, live].std(0), 1.0, atol=0.05)
+    kind = ObsNormalizer(2)                                       # one statistic cannot remove the offsets
+    for t in range(200):
+        kind.update(nodes[t], glob[t], mask)
+    nk = kind.normalize(nodes[-1], glob[-1], mask)[0]
+    assert abs(float(nk[1][torch.from_numpy(mask[1])].mean())) > 0.5
+    # the same input normalises differently for the two bodies, equally for the same body
+    same_n, same_g = np.repeat(nodes[-1][:1], 3, axis=0), np.repeat(glob[-1][:1], 3, axis=0)
+    ns, _ = norm.normalize(same_n, same_g, np.ones((3, 25), dtype=bool), body_index)
+    assert torch.equal(ns[0], ns[2]) and not torch.equal(ns[0], ns[1])
+    other = ObsNormalizer(2)                                      # state round trip
+    other.load_state_dict(norm.state_dict())
+    assert other.n_bodies == 2 and torch.equal(other.normalize(nodes[0], glob[0], mask, body_index)[0],
+                                               norm.normalize(nodes[0], glob[0], mask, body_index)[0])
+    with pytest.raises(ValueError, match="needs body_index"):
+        norm.normalize(nodes[0], glob[0], mask)
+    with pytest.raises(ValueError, match=r"body_index must hold 3 indices in 0..1"):
+        norm.update(nodes[0], glob[0], mask, np.array([0, 1, 2]))
+    fresh = norm.for_new_bodies(4)
+    assert fresh.n_bodies == 4 and fresh.body_nodes[0].count < 1 and fresh.clip == norm.clip
+    assert norm.nodes.count < 1                                    # body mode keeps only per-body statistics

@@ -107,3 +107,48 @@ def test_generate_end_to_end_small(tmp_path):
     again = R.generate("Walker-v0", seed=1, cfg=cfg)
     assert all((a == b).all() for a, b in zip(again.bodies, rs.bodies))
     assert np.allclose(again.train_scores, rs.train_scores)
+
+
+@pytest.mark.parametrize("task", ["Walker-v0", "Pusher-v0", "Carrier-v0"])
+def test_paper_sets_load_obey_the_rules_and_carry_provenance(task):
+    rs = R.load_robot_set(task, robots="paper")
+    assert rs.robots == "paper" and len(rs.train) == 15 and len(rs.unseen) == 10
+    for b in rs.bodies:
+        assert b.shape == (5, 5) and b.dtype == np.int64
+        M.validate_body(b)
+    sim = M.similarity_matrix(rs.bodies)
+    assert (sim[~np.eye(25, dtype=bool)] < 0.7).all()
+    assert "BFUCP" in rs.meta["source"] and "inferred" in rs.meta["why"]
+    shared = R.DATA_DIR.parents[2].parent / "shared" / "robots" / "paper" / f"{task}.json"
+    doc = json.loads((R.PAPER_DIR / f"{task}.json").read_text())
+    assert [R.body_rows(b) for b in rs.train] == doc["train"]        # 0..14 train, as in the file
+    if shared.is_file():                                              # the developers' copy: identical
+        assert json.loads(shared.read_text()) == doc
+    generated = R.load_robot_set(task)                                # default of load_robot_set: ours
+    assert generated.robots == "hmlib" and R.body_rows(generated.train[0]) != R.body_rows(rs.train[0])
+
+
+def test_robot_set_choice_resolves_and_refuses():
+    assert R.paper_tasks() == ("Walker-v0", "Pusher-v0", "Carrier-v0")
+    assert R.resolve_robots("Walker-v0") == R.resolve_robots("Walker-v0", "default") == "paper"
+    assert R.resolve_robots("Catcher-v0") == "hmlib" and R.resolve_robots("Walker-v0", "hmlib") == "hmlib"
+    with pytest.raises(ValueError, match="UpStepper-v0 has no paper robot set; the tasks that have one: "
+                                         "Walker-v0, Pusher-v0, Carrier-v0"):
+        R.resolve_robots("UpStepper-v0", "paper")
+    with pytest.raises(ValueError, match="unknown robot set 'ours'; known: paper, hmlib"):
+        R.resolve_robots("Walker-v0", "ours")
+    with pytest.raises(ValueError, match="has no paper robot set"):
+        R.load_robot_set("Catcher-v0", robots="paper")
+
+
+def test_paper_set_file_is_validated(tmp_path):
+    doc = json.loads((R.PAPER_DIR / "Walker-v0.json").read_text())
+    doc["unseen"][0] = doc["train"][0]
+    p = tmp_path / "Walker-v0.json"
+    p.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="share"):
+        R.load_robot_set("Walker-v0", p, robots="paper")
+    del doc["source"]
+    p.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="malformed"):
+        R.load_robot_set("Walker-v0", p, robots="paper")
