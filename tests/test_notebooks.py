@@ -83,15 +83,19 @@ def test_tables_from_fixtures_hold_ours_and_paper(executed):
     import pandas as pd
 
     t = pd.read_csv(tmp / "fig" / "table_train_final.csv")
-    assert len(t) == 8 and {"ours_final", "paper_final"} <= set(t.columns)
+    assert len(t) == 8 and {"ours_final", "ours_stoch_final", "paper_at_iteration", "paper_final"} <= set(t.columns)
+    assert set(t["robots"]) == {"paper"} and t["ours_stoch_final"].notna().all()
     z = pd.read_csv(tmp / "fig" / "table_transfer.csv")
-    assert {"ours_zero_shot", "paper_zero_shot", "ours_finetuned", "paper_finetuned"} <= set(z.columns)
+    assert {"ours_zero_shot", "ours_stoch_zero_shot", "paper_zero_shot", "ours_finetuned", "paper_finetuned"} \
+        <= set(z.columns)
 
 
 @pytest.mark.parametrize("name, override, message", [
     ("01_training_curves", dict(tasks=["Walker-v0", "Hopper-v0"]), "unknown task 'Hopper-v0'"),
     ("02_transfer", dict(methods=["hm-d", "gnn"]), "unknown method 'gnn'"),
     ("03_attention", dict(profile="turbo"), "unknown profile 'turbo'"),
+    ("01_training_curves", dict(metric="median"), "unknown metric 'median'"),
+    ("02_transfer", dict(robots="paper", tasks=["Catcher-v0"]), "Catcher-v0 has no paper robot set"),
     ("00_tasks_and_robots", dict(results_dir="/nonexistent/results"), "does not exist"),
 ])
 def test_bad_parameter_stops_in_the_first_cells(tmp_path, name, override, message):
