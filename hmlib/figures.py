@@ -15,7 +15,7 @@ import pandas as pd
 
 import hmlib
 from hmlib import TASKS
-from hmlib.results import METHOD_COLORS, METHOD_LABELS, PROJECT_ROOT, AttentionRun, stable_rank
+from hmlib.results import METHOD_COLORS, METHOD_LABELS, METRICS, PROJECT_ROOT, AttentionRun, stable_rank
 
 
 # --------------------------------------------------------------------------- figures
@@ -78,16 +78,23 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
     for task, ax in by_task.items():
         s_t = summary[summary["task"] == task]
         ours_max = float(s_t["iteration"].max()) if len(s_t) else 0.0
+        sets = sorted(set(s_t["robots"])) if "robots" in s_t.columns else [None]
         for method in methods:
             color = METHOD_COLORS.get(method, None)
-            s = s_t[s_t["method"] == method].sort_values("iteration")
-            if len(s):
+            for k, rset in enumerate(sets):  # one curve per robot set: sets are never averaged together
+                s = s_t[s_t["method"] == method]
+                if rset is not None:
+                    s = s[s["robots"] == rset]
+                s = s.sort_values("iteration")
+                if not len(s):
+                    continue
+                label = METHOD_LABELS.get(method, method) + (f" ({rset} robots)" if len(sets) > 1 else "")
                 x, y, e = s["iteration"].to_numpy(float), s["mean"].to_numpy(float), s["std"].to_numpy(float)
-                (h,) = ax.plot(x, y, color=color, lw=1.8, label=METHOD_LABELS.get(method, method))
+                (h,) = ax.plot(x, y, color=color, lw=1.8, ls=("-", ":", "-.")[k % 3], label=label)
                 ax.fill_between(x, y - e, y + e, color=color, alpha=0.2, lw=0)
                 if mark_zero and (x == 0).any():
                     ax.plot([0], y[x == 0][:1], "o", color=color, ms=5)
-                handles[method] = h
+                handles[(method, rset)] = h
             if paper is not None:
                 p = paper[(paper["task"] == task) & (paper["method"] == method)].sort_values("iteration")
                 if len(p):
@@ -102,7 +109,8 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
     for ax in flat[: len(tasks)]:
         ax.set_ylabel(ylabel)
     from matplotlib.lines import Line2D
-    legend = [handles[m] for m in methods if m in handles]
+    legend = [h for (m, _r), h in sorted(handles.items(), key=lambda kv: (list(methods).index(kv[0][0]),
+                                                                         str(kv[0][1])))]
     legend.append(Line2D([], [], color="0.4", ls="--", alpha=0.6,
                          label="paper" + (" (iterations rescaled to our run)" if paper_x == "scaled" else "")))
     fig.legend(handles=legend, loc="lower center", ncol=len(legend), frameon=False, bbox_to_anchor=(0.5, -0.02))
@@ -112,16 +120,23 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
     return fig
 
 
-def plot_zero_shot(table: pd.DataFrame, tasks: Sequence[str], methods: Sequence[str], title: str = ""):
-    """Bars per task: our zero-shot return (± std over seeds) beside the paper's (faint, hatched)."""
+def plot_zero_shot(table: pd.DataFrame, tasks: Sequence[str], methods: Sequence[str], title: str = "",
+                   metric: str = "deterministic"):
+    """Bars per task: our zero-shot return (± std over seeds) beside the paper's (faint, hatched).
+
+    ``metric``: "deterministic" (``ours_zero_shot``) or "stochastic" (``ours_stoch_zero_shot``,
+    the paper's protocol)."""
+    if metric not in METRICS:
+        raise ValueError(f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
+    pre = "ours_stoch_" if metric == "stochastic" else "ours_"
     plt = _plt()
     fig, ax = plt.subplots(figsize=(max(6.0, 1.8 * len(tasks)), 3.4))
     width = 0.8 / max(1, len(methods))
     for j, method in enumerate(methods):
         color = METHOD_COLORS.get(method)
         rows = [table[(table["task"] == t) & (table["method"] == method)] for t in tasks]
-        ours = [float(r["ours_zero_shot"].iloc[0]) if len(r) else np.nan for r in rows]
-        err = [float(r["ours_zero_shot_std"].iloc[0]) if len(r) else 0.0 for r in rows]
+        ours = [float(r[pre + "zero_shot"].iloc[0]) if len(r) else np.nan for r in rows]
+        err = [float(np.nan_to_num(r[pre + "zero_shot_std"].iloc[0])) if len(r) else 0.0 for r in rows]
         paper = [float(r["paper_zero_shot"].iloc[0]) if len(r) else np.nan for r in rows]
         x = np.arange(len(tasks)) - 0.4 + width * (j + 0.5)
         ax.bar(x - width * 0.2, ours, width * 0.55, yerr=err, color=color, label=METHOD_LABELS.get(method, method),
@@ -130,7 +145,7 @@ def plot_zero_shot(table: pd.DataFrame, tasks: Sequence[str], methods: Sequence[
     ax.axhline(0, color="0.3", lw=0.8)
     ax.set_xticks(np.arange(len(tasks)))
     ax.set_xticklabels(tasks)
-    ax.set_ylabel("zero-shot return (unseen bodies)")
+    ax.set_ylabel(f"zero-shot return, {metric} (unseen bodies)")
     from matplotlib.patches import Patch
     h, _ = ax.get_legend_handles_labels()
     h.append(Patch(facecolor="0.6", alpha=0.3, hatch="//", label="paper (narrow, hatched)"))

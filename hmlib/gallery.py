@@ -1,7 +1,8 @@
 """The gallery: every exported policy moving on two training and two unseen bodies, as a small GIF.
 
-``figures/gallery/<task>_<method>_seed<S>[-finetune]_<profile>.gif`` (+ ``.mp4`` where
-imageio-ffmpeg is installed) per policy file under ``results/policies/`` (:mod:`hmlib.policies`):
+``figures/gallery/<task>_<method>_seed<S>[-finetune]_<profile>_<robots>.gif`` (+ ``.mp4`` where
+imageio-ffmpeg is installed) per policy file under ``results/policies/<profile>/<robots>/``
+(:mod:`hmlib.policies`; ``robots`` "default": each task's default set, as the runs resolve it):
 the four bodies side by side, each panel titled with its split, index and episode return
 (deterministic evaluation, the project's protocol, first episode). Made from the policy files
 alone, no training: ``python -m hmlib gallery`` and the gallery cells of notebooks 01 and 02
@@ -19,7 +20,7 @@ from typing import Any, Sequence
 import numpy as np
 
 import hmlib
-from hmlib.results import policy_path
+from hmlib.results import policy_path, resolve_robots
 
 GALLERY_DIR = "gallery"
 MAX_GIF_BYTES = 1_500_000
@@ -27,20 +28,25 @@ PANEL_SIZE = (2.8, 1.9)   # inches per body panel
 PANEL_DPI = 64
 
 
-def gallery_name(task: str, method: str, seed: int, profile: str, finetune: bool = False) -> str:
-    """File stem of a policy's gallery GIF: ``<task>_<method>_seed<S>[-finetune]_<profile>``."""
-    return f"{task}_{method}_seed{int(seed)}{'-finetune' if finetune else ''}_{profile}"
+def gallery_name(task: str, method: str, seed: int, profile: str, finetune: bool = False,
+                 robots: str | None = None) -> str:
+    """File stem of a policy's gallery GIF: ``<task>_<method>_seed<S>[-finetune]_<profile>_<robots>``
+    (``robots`` None / "default": the task's default set)."""
+    return f"{task}_{method}_seed{int(seed)}{'-finetune' if finetune else ''}_{profile}_{resolve_robots(task, robots)}"
 
 
 def find_policies(results_dir: str | Path, profile: str, tasks: Sequence[str] | None = None,
                   methods: Sequence[str] | None = None, seeds: Sequence[int] | None = None,
-                  finetune: bool | None = None) -> list[tuple[str, str, int, bool, Path]]:
-    """Exported policies under ``<results_dir>/policies/<profile>/``: (task, method, seed, finetune,
-    path), in task order then method then seed; None filters = all found."""
+                  finetune: bool | None = None, robots: str | None = "default"
+                  ) -> list[tuple[str, str, int, bool, Path]]:
+    """Exported policies under ``<results_dir>/policies/<profile>/<robots>/``: (task, method, seed,
+    finetune, path), in task order then method then seed; None filters = all found. ``robots``: one
+    set per task ("default": the task's default set, "paper", "hmlib"), as the notebooks choose it."""
     root = Path(results_dir) / "policies" / profile
     out = []
     for task in (tasks or hmlib.TASKS):
-        tdir = root / task
+        rset = resolve_robots(task, robots)
+        tdir = root / rset / task
         if not tdir.is_dir():
             continue
         for mdir in sorted(p for p in tdir.iterdir() if p.is_dir()):
@@ -55,7 +61,7 @@ def find_policies(results_dir: str | Path, profile: str, tasks: Sequence[str] | 
                     continue
                 if (seeds is not None and seed not in seeds) or (finetune is not None and ft != finetune):
                     continue
-                if f == policy_path(results_dir, profile, task, mdir.name, seed, ft):
+                if f == policy_path(results_dir, profile, task, mdir.name, seed, ft, robots=rset):
                     out.append((task, mdir.name, seed, ft, f))
     return out
 
@@ -100,14 +106,16 @@ def gallery_gif(policy: Any, path: str | Path, n_train: int = 2, n_unseen: int =
 def make_gallery(results_dir: str | Path = "results", figures_dir: str | Path = "figures", profile: str = "cpu",
                  tasks: Sequence[str] | None = None, methods: Sequence[str] | None = None,
                  seeds: Sequence[int] | None = None, finetune: bool | None = None, force: bool = False,
-                 max_steps: int | None = None, threads: int | None = None, quiet: bool = False) -> list[Path]:
-    """GIFs of the exported policies found (see :func:`find_policies`) in ``<figures_dir>/gallery/``;
-    a GIF newer than its policy file is kept unless ``force``. Returns the GIF paths, in order."""
+                 max_steps: int | None = None, threads: int | None = None, quiet: bool = False,
+                 robots: str | None = "default") -> list[Path]:
+    """GIFs of the exported policies found (see :func:`find_policies`, ``robots`` as there) in
+    ``<figures_dir>/gallery/``; a GIF newer than its policy file is kept unless ``force``. Returns
+    the GIF paths, in order."""
     from hmlib.policies import load
 
     out = []
-    for task, method, seed, ft, src in find_policies(results_dir, profile, tasks, methods, seeds, finetune):
-        gif = Path(figures_dir) / GALLERY_DIR / f"{gallery_name(task, method, seed, profile, ft)}.gif"
+    for task, method, seed, ft, src in find_policies(results_dir, profile, tasks, methods, seeds, finetune, robots):
+        gif = Path(figures_dir) / GALLERY_DIR / f"{gallery_name(task, method, seed, profile, ft, robots)}.gif"
         if not force and gif.is_file() and gif.stat().st_mtime >= src.stat().st_mtime:
             out.append(gif)
             continue
@@ -121,12 +129,16 @@ def make_gallery(results_dir: str | Path = "results", figures_dir: str | Path = 
 
 def for_notebook(params: Any, finetune: bool, max_steps: int | None = None) -> list[Path]:
     """The gallery of the runs a notebook plots (``params``: :class:`hmlib.results.Params`): made or
-    updated under ``params.figures_dir/gallery``; prints a note when there is no exported policy."""
+    updated under ``params.figures_dir/gallery``, of the notebook's robot sets (``params.robots``);
+    prints a note when there is no exported policy."""
+    robots = getattr(params, "robots", "default")
     gifs = make_gallery(params.results_dir, params.figures_dir, params.profile, params.tasks, params.methods,
-                        params.seeds, finetune=finetune, max_steps=max_steps)
+                        params.seeds, finetune=finetune, max_steps=max_steps, robots=robots)
     if not gifs:
         kind = "fine-tuned" if finetune else "trained"
-        print(f"no exported {kind} policies of profile {params.profile} in {params.results_dir}/policies "
+        sets = ", ".join(f"{t}: {resolve_robots(t, robots)}" for t in params.tasks)
+        print(f"no exported {kind} policies of profile {params.profile} and robots ({sets}) in "
+              f"{params.results_dir}/policies "
               f"(runs export them when they finish; `python -m hmlib export` makes one from a checkpoint)")
     return gifs
 
@@ -157,9 +169,11 @@ def show(paths: Sequence[str | Path], width: int | None = None) -> Any:
 
 def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     """Options of ``gallery``."""
-    from hmlib.config import PROFILES
-
-    parser.add_argument("--profile", default="cpu", choices=list(PROFILES), help="policies of this profile")
+    parser.add_argument("--profile", default="cpu",
+                        help="policies of this profile (default cpu; overrides as the runs name them, "
+                             "cpu+node_stats=body)")
+    parser.add_argument("--robots", default="default", choices=["default", "paper", "hmlib"],
+                        help="robot set of the policies (default: each task's default set)")
     parser.add_argument("--results-dir", default="results", help="results root holding policies/ (default results/)")
     parser.add_argument("--figures-dir", default="figures", help="GIFs go to FIGURES_DIR/gallery (default figures/)")
     parser.add_argument("--tasks", nargs="+", default=None, choices=list(hmlib.TASKS))
@@ -176,8 +190,12 @@ def run(args: argparse.Namespace) -> int:
     """``python -m hmlib gallery``; ValueError -> message on stderr, exit 2."""
     ft = {"yes": True, "no": False, "both": None}[args.finetune]
     try:
-        gifs = make_gallery(args.results_dir, args.figures_dir, args.profile, args.tasks, args.methods, args.seeds,
-                            finetune=ft, force=args.force, max_steps=args.max_steps, threads=args.threads)
+        from hmlib.config import get_profile
+
+        profile = get_profile(args.profile).name  # the runs' spelling of any overrides (ValueError if bad)
+        gifs = make_gallery(args.results_dir, args.figures_dir, profile, args.tasks, args.methods, args.seeds,
+                            finetune=ft, force=args.force, max_steps=args.max_steps, threads=args.threads,
+                            robots=args.robots)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

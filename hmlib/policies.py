@@ -1,23 +1,28 @@
 """Exported policies: the file format, loading, and evaluating a trained controller on any bodies.
 
-A policy file (``results/policies/<profile>/<task>/<method>/seed<S>[-finetune].pt``, see
+A policy file (``results/policies/<profile>/<robots>/<task>/<method>/seed<S>[-finetune].pt``, see
 :func:`hmlib.results.policy_path`; written by :func:`hmlib.experiments.export_policy` at the end of
 every finished training and fine-tuning run) is a dict of plain tensors / str / int / float /
 lists / dicts, loadable with ``torch.load(weights_only=True)``:
 
 - ``kind`` = "hmlib-policy", ``format`` (int, :data:`FORMAT`), ``version`` (hmlib version that wrote it);
-- identity: ``task``, ``method``, ``seed``, ``profile``, ``phase`` ("train" | "finetune"),
-  ``iteration``, ``env_steps``, ``global_dim``, ``model_overrides`` (dict), ``exported_from``
-  (checkpoint name), and ``identity``: every identity field of the run's checkpoint (kind, task,
-  method, seed, profile, config, source, ... whatever the run records) except its body tensor;
+- identity: ``task``, ``method``, ``seed``, ``profile`` (overrides included, ``cpu+node_stats=body``),
+  ``robots`` (the run's robot set, "paper" | "hmlib"; files written before it read as "hmlib"),
+  ``phase`` ("train" | "finetune"), ``iteration``, ``env_steps``, ``global_dim``, ``model_overrides``
+  (dict), ``exported_from`` (checkpoint name), and ``identity``: every identity field of the run's
+  checkpoint (kind, task, method, seed, profile, robots, config, source, ... whatever the run
+  records) except its body tensor;
 - ``train_bodies`` [n_train, 5, 5] and ``unseen_bodies`` [n_unseen, 5, 5] (int8) of the run;
 - ``actor``: the actor network's state dict, floating tensors in ``actor_dtype`` (bfloat16:
   hm-d's 0.97M actor parameters take 1.9 MB); the critic and optimiser stay in ``checkpoints/``;
 - ``obs_norm``: the frozen observation statistics (:class:`hmlib.ppo.ObsNormalizer` state, float64).
+  With per-body statistics (node_stats="body") they are those of the run's own bodies (``train_bodies``
+  for phase "train", ``unseen_bodies`` for "finetune"); evaluating other bodies first gathers theirs
+  from a rollout of the frozen policy (:func:`hmlib.ppo.gather_obs_stats`, as ``transfer`` does).
 
 Python API::
 
-    pol = load("results/policies/cpu/Walker-v0/hm-d/seed0.pt")    # -> Policy (refuses bad files)
+    pol = load("results/policies/cpu/paper/Walker-v0/hm-d/seed0.pt")  # -> Policy (refuses bad files)
     df = evaluate(pol, "Walker-v0", pol.bodies("unseen"), episodes=1, stochastic=False)
     bodies = read_bodies("my_bodies.json")                         # robot-set file or a JSON list of grids
 
@@ -46,6 +51,7 @@ NON_IDENTITY_KEYS = frozenset({"trainer", "bodies", "format", "iteration", "comp
 _REQUIRED = ("task", "method", "seed", "profile", "phase", "iteration", "env_steps", "global_dim",
              "model_overrides", "identity", "train_bodies", "unseen_bodies", "actor", "actor_dtype", "obs_norm")
 _DTYPES = ("bfloat16", "float16", "float32")
+LEGACY_ROBOTS = "hmlib"  # the robot set of runs (and files) from before robot sets were recorded
 
 
 # ----------------------------------------------------------------------------- writing
@@ -76,6 +82,7 @@ def from_checkpoint(ck: dict[str, Any], train_bodies: Sequence[np.ndarray], unse
     return dict(
         kind=KIND, format=FORMAT, version=hmlib.__version__,
         task=str(ck["task"]), method=str(ck["method"]), seed=int(ck["seed"]), profile=str(ck["profile"]),
+        robots=str(ck.get("robots", LEGACY_ROBOTS)),
         phase="finetune" if ck.get("kind") == "finetune" else "train",
         iteration=int(ck["iteration"]), env_steps=int(trainer.get("env_steps", 0)),
         global_dim=int(obs_norm["global_dim"]), model_overrides=dict(config.get("model_overrides") or {}),
@@ -100,7 +107,7 @@ class Policy:
     statistics and the run's identity.
 
     Attributes: ``model`` (an ``ActorCritic`` whose critic is NOT trained: use the actor only),
-    ``obs_norm``, ``task``, ``method``, ``seed``, ``profile``, ``phase``, ``iteration``, ``env_steps``,
+    ``obs_norm``, ``task``, ``method``, ``seed``, ``profile``, ``robots``, ``phase``, ``iteration``, ``env_steps``,
     ``global_dim``, ``identity`` (dict), ``meta`` (every non-tensor field of the file), ``path``.
     """
 
@@ -108,6 +115,7 @@ class Policy:
         self.model, self.obs_norm, self.path = model, obs_norm, path
         self.task, self.method = str(data["task"]), str(data["method"])
         self.seed, self.profile, self.phase = int(data["seed"]), str(data["profile"]), str(data["phase"])
+        self.robots = str(data.get("robots", dict(data["identity"]).get("robots", LEGACY_ROBOTS)))
         self.iteration, self.env_steps = int(data["iteration"]), int(data["env_steps"])
         self.global_dim = int(data["global_dim"])
         self.identity = dict(data["identity"])
@@ -120,6 +128,53 @@ class Policy:
         if split not in self._bodies:
             raise ValueError(f"split must be 'train' or 'unseen', got {split!r}")
         return [b.copy() for b in self._bodies[split]]
+
+    @property
+    def own_split(self) -> str:
+        """The split the policy was trained on ("train", or "unseen" for a fine-tuned policy): the
+        bodies its per-body statistics (node_stats="body") belong to."""
+        return "unseen" if self.phase == "finetune" else "train"
+
+    def _own_index(self, bodies: Sequence[np.ndarray]) -> list[int | None]:
+        own = self._bodies[self.own_split]
+        return [next((j for j, o in enumerate(own) if np.array_equal(o, np.asarray(b))), None) for b in bodies]
+
+    def normalizer(self, bodies: Sequence[np.ndarray], task: str | None = None, threads: int | None = None,
+                   arch: str = "cpu") -> Any:
+        """The observation normaliser for evaluating ``bodies``: the frozen one; with per-body
+        statistics (node_stats="body") a copy holding one set per body in ``bodies`` (its
+        ``body_index`` is the position in ``bodies``): the run's own for its own bodies, the others
+        gathered from a rollout of the frozen policy (:func:`hmlib.ppo.gather_obs_stats`, the
+        run's ``n_steps`` steps of ``finetune_n_envs`` (or ``n_envs``) copies per body, reset with
+        :data:`EVAL_SEED`, as ``transfer`` does for the unseen bodies)."""
+        norm = self.obs_norm
+        if norm.node_stats != "body":
+            return norm
+        from hmlib.ppo import gather_obs_stats
+        from hmlib.sim import VecEnv
+
+        out = norm.for_new_bodies(len(bodies))
+        index = self._own_index(bodies)
+        for i, j in enumerate(index):
+            if j is not None:
+                out.body_nodes[i].load_state_dict(norm.body_nodes[j].state_dict())
+                out.body_globals[i].load_state_dict(norm.body_globals[j].state_dict())
+        new = [i for i, j in enumerate(index) if j is None]
+        if new:
+            cfg = dict(self.identity.get("config") or {})
+            ppo = dict(cfg.get("ppo") or {})
+            copies = int(cfg.get("finetune_n_envs") or ppo.get("n_envs") or 1)
+            fresh = [np.asarray(bodies[i]) for i in new]
+            tmp = norm.for_new_bodies(len(fresh))
+            env = VecEnv(task or self.task, fresh, copies=copies, seed=EVAL_SEED, arch=arch, threads=threads)
+            try:
+                gather_obs_stats(env, self.model, tmp, fresh, int(ppo.get("n_steps", 128)), EVAL_SEED)
+            finally:
+                env.close()
+            for k, i in enumerate(new):
+                out.body_nodes[i].load_state_dict(tmp.body_nodes[k].state_dict())
+                out.body_globals[i].load_state_dict(tmp.body_globals[k].state_dict())
+        return out
 
     def act(self, nodes: np.ndarray, globals_: np.ndarray, bodies: Sequence[np.ndarray]) -> np.ndarray:
         """Mean action [E, 25] (0 off the actuators) for raw observations nodes [E, 25, 8] and
@@ -135,12 +190,21 @@ class Policy:
                              f"{globals_.shape}")
         if len(bodies) != len(nodes):
             raise ValueError(f"need one body per env: {len(bodies)} bodies for {len(nodes)} observations")
-        n, g = self.obs_norm.normalize(nodes, globals_, cell_masks(bodies))
+        body_index = None
+        if self.obs_norm.node_stats == "body":  # per-body statistics: only the run's own bodies have them
+            index = self._own_index(bodies)
+            if any(j is None for j in index):
+                raise ValueError(f"this policy normalises per body (node_stats=body) and has statistics only for "
+                                 f"its {self.own_split} bodies; use evaluate() / normalizer(), which gather "
+                                 f"them for other bodies")
+            body_index = np.asarray(index, dtype=np.int64)
+        n, g = self.obs_norm.normalize(nodes, globals_, cell_masks(bodies), body_index)
         with torch.no_grad():
             return deterministic_action(self.model, n, g, self.model.graphs(list(bodies))).numpy().astype(np.float64)
 
     def __repr__(self) -> str:
-        return (f"Policy({self.task}, {self.method}, seed {self.seed}, profile {self.profile}, {self.phase} "
+        return (f"Policy({self.task}, {self.method}, seed {self.seed}, profile {self.profile}, {self.robots} "
+                f"robots, {self.phase} "
                 f"iteration {self.iteration}, {self.env_steps} env steps)")
 
 
@@ -337,6 +401,7 @@ def rollout(policy: Policy, task: str | None, bodies: Sequence[np.ndarray] | str
     import torch
 
     task, bodies = _check_eval_args(policy, task, bodies, episodes)
+    obs_norm = policy.normalizer(bodies, task, threads=threads)
     ev = make_evaluator(task, bodies, episodes, max_steps=max_steps, threads=threads)
     env = ev.env
     firsts = [b * int(episodes) for b in range(len(bodies))]  # env of each body's episode 0
@@ -353,7 +418,7 @@ def rollout(policy: Policy, task: str | None, bodies: Sequence[np.ndarray] | str
 
     gen = torch.Generator().manual_seed(int(seed)) if stochastic else None
     try:
-        returns = ev.evaluate(policy.model, policy.obs_norm, stochastic=bool(stochastic), generator=gen,
+        returns = ev.evaluate(policy.model, obs_norm, stochastic=bool(stochastic), generator=gen,
                               observer=observe if record else None)
         lengths = ev.episode_lengths.copy()
     finally:
@@ -370,11 +435,12 @@ def evaluate(policy: Policy, task: str | None = None, bodies: Sequence[np.ndarra
 
     The protocol is the project's (:class:`hmlib.ppo.Evaluator`): ``episodes`` episodes per body
     from resets with :data:`EVAL_SEED` (Catcher-v0: the fixed package offsets per episode index),
-    frozen observation statistics, mean actions, or with ``stochastic`` actions sampled with the
+    frozen observation statistics (per-body ones for bodies not the run's own: see
+    :meth:`Policy.normalizer`), mean actions, or with ``stochastic`` actions sampled with the
     policy's fixed std (0.9) from a torch Generator seeded with ``seed``. ``task`` defaults to the
     policy's (another task is refused). ``gif_dir``: one GIF per body of its first episode.
     Columns: body, grid (the body's rows), return (mean over episodes), return_std, episode_length
-    (mean), episodes, stochastic, task, method, seed, profile, phase, iteration. Bad bodies raise
+    (mean), episodes, stochastic, task, method, seed, profile, robots, phase, iteration. Bad bodies raise
     ValueError naming their index before any simulation."""
     import pandas as pd
 
@@ -386,7 +452,7 @@ def evaluate(policy: Policy, task: str | None = None, bodies: Sequence[np.ndarra
         body=np.arange(len(grids)), grid=[body_strings(b) for b in grids], **{"return": r.returns.mean(axis=1)},
         return_std=r.returns.std(axis=1), episode_length=r.lengths.mean(axis=1), episodes=int(episodes),
         stochastic=bool(stochastic), task=task, method=policy.method, seed=policy.seed, profile=policy.profile,
-        phase=policy.phase, iteration=policy.iteration))
+        robots=policy.robots, phase=policy.phase, iteration=policy.iteration))
     if gif_dir is not None:
         from hmlib.sim.render import rollout_frames, save_gif
 
@@ -402,13 +468,15 @@ def evaluate(policy: Policy, task: str | None = None, bodies: Sequence[np.ndarra
 
 def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     """Options of ``evaluate``."""
-    from hmlib.config import PROFILES
-
-    parser.add_argument("--policy", default=None, help="policy file (else found from --task/--method/--seed/--profile)")
+    parser.add_argument("--policy", default=None,
+                        help="policy file (else found from --task/--method/--seed/--profile/--robots)")
     parser.add_argument("--task", default=None, choices=list(hmlib.TASKS))
     parser.add_argument("--method", default=None, help="method of the exported run (hm-d, hm-n, ...)")
     parser.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
-    parser.add_argument("--profile", default="cpu", choices=list(PROFILES), help="run profile (default cpu)")
+    parser.add_argument("--profile", default="cpu",
+                        help="run profile (default cpu), overrides included as the run named it (cpu+node_stats=body)")
+    parser.add_argument("--robots", default=None, choices=["default", "paper", "hmlib"],
+                        help="the run's robot set (default: the task's default, as the runs resolve it)")
     parser.add_argument("--finetune", action="store_true", help="the fine-tuned policy (seed<S>-finetune.pt)")
     parser.add_argument("--results-dir", default="results", help="results root holding policies/ (default results/)")
     parser.add_argument("--bodies", default=None, metavar="FILE.json",
@@ -434,8 +502,13 @@ def run(args: argparse.Namespace) -> int:
             path = Path(args.policy)
         else:
             if not args.task or not args.method:
-                raise ValueError("give --policy FILE, or --task and --method (with --seed, --profile) of an exported run")
-            path = policy_path(args.results_dir, args.profile, args.task, args.method, args.seed, args.finetune)
+                raise ValueError("give --policy FILE, or --task and --method (with --seed, --profile, --robots) of an "
+                                 "exported run")
+            from hmlib.config import get_profile
+
+            profile = get_profile(args.profile).name  # the run's spelling of any overrides (ValueError if bad)
+            path = policy_path(args.results_dir, profile, args.task, args.method, args.seed, args.finetune,
+                               robots=args.robots)
         if args.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
         if args.seed < 0:

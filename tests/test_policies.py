@@ -66,13 +66,14 @@ def _random_obs(bodies, global_dim, seed=0):
 
 def test_every_finished_run_exports_its_policy(run):
     train_pol, ft_pol = _paths(run)
-    assert train_pol == run / "results" / "policies" / "smoke" / "Walker-v0" / "hm-d" / "seed0.pt"
+    assert train_pol == run / "results" / "policies" / "smoke" / "paper" / "Walker-v0" / "hm-d" / "seed0.pt"
     for path, phase, iters, own in ((train_pol, "train", SMOKE.iterations, "train_bodies"),
                                     (ft_pol, "finetune", SMOKE.finetune_iterations, "unseen_bodies")):
         assert 1e5 < path.stat().st_size < 4e6
         d = torch.load(path, weights_only=True)
         assert d["kind"] == "hmlib-policy" and d["format"] == P.FORMAT and d["phase"] == phase
         assert (d["task"], d["method"], d["seed"], d["profile"]) == ("Walker-v0", "hm-d", 0, "smoke")
+        assert d["robots"] == "paper" and d["identity"]["robots"] == "paper"   # Walker-v0's default set
         assert d["iteration"] == iters and d["global_dim"] == 2 and d["env_steps"] > 0
         assert d["identity"]["config"] == SMOKE.to_dict() and "bodies" not in d["identity"]
         assert all(v.dtype == torch.bfloat16 for v in d["actor"].values() if v.is_floating_point())
@@ -204,7 +205,9 @@ def test_stochastic_evaluation_is_seeded(run):
     d = P.evaluate(pol, stochastic=False, **kw)
     assert np.array_equal(a["return"], b["return"])
     assert not np.array_equal(a["return"], c["return"]) and not np.array_equal(a["return"], d["return"])
-    assert (a["return_std"] > 0).all() and (d["return_std"] == 0).all()  # sampled episodes differ
+    # sampled episodes differ; mean-action copies of a body agree up to float noise of the batched
+    # forward pass (6e-12 seen on the paper robots, Walker-v0's default set)
+    assert (a["return_std"] > 1e-6).all() and (d["return_std"] < 1e-9).all()
 
 
 def test_bodies_as_int_lists_strings_and_robot_set(run, tmp_path):
@@ -218,7 +221,7 @@ def test_bodies_as_int_lists_strings_and_robot_set(run, tmp_path):
     assert all(np.array_equal(x, y) for x, y in zip(a, b)) and len(a) == SMOKE.n_unseen_bodies
     ra = P.evaluate(pol, "Walker-v0", a, max_steps=10)
     assert np.array_equal(ra["return"], P.evaluate(pol, "Walker-v0", "unseen", max_steps=10)["return"])
-    rs = P.read_bodies(ROBOTS / "Walker-v0.json", "unseen")
+    rs = P.read_bodies(ROBOTS / "paper" / "Walker-v0.json", "unseen")  # the run used Walker-v0's default set
     assert len(rs) == 10 and np.array_equal(rs[0], bodies[0])
     assert len(P.read_bodies(ROBOTS / "Walker-v0.json")) == 25
 
@@ -302,7 +305,7 @@ def test_gallery_gif_from_the_smoke_policies(run, tmp_path):
 
     gifs = G.make_gallery(run / "results", tmp_path / "fig", "smoke", max_steps=40)
     names = [g.name for g in gifs]
-    assert names == ["Walker-v0_hm-d_seed0-finetune_smoke.gif", "Walker-v0_hm-d_seed0_smoke.gif"]
+    assert names == ["Walker-v0_hm-d_seed0-finetune_smoke_paper.gif", "Walker-v0_hm-d_seed0_smoke_paper.gif"]
     for g in gifs:
         assert g.parent == tmp_path / "fig" / "gallery"
         assert 1000 < g.stat().st_size < G.MAX_GIF_BYTES
@@ -321,3 +324,102 @@ def test_full_episode_gif_stays_small(run, tmp_path):
     pol = P.load(_paths(run)[0])
     (gif,) = G.gallery_gif(pol, tmp_path / "g.gif", mp4=False)
     assert gif.stat().st_size < G.MAX_GIF_BYTES
+
+
+# ----------------------------------------------------------------------------- robot sets, profiles with overrides
+
+
+def test_stochastic_evaluate_is_the_runs_stochastic_evaluation(run):
+    """One stochastic evaluation: evaluate(stochastic, seed=the run's seed of that iteration) gives the
+    numbers Evaluator.evaluate(stochastic=True, iteration=it) gives the runs' eval_return_stochastic."""
+    ck = ex.load_checkpoint(ex.checkpoint_path(run / "ck", "smoke", "Walker-v0", "hm-d", 0) / "latest.pt")
+    pol = P.load(_paths(run)[0])
+    rounded, norm = _rounded_model(ck, "hm-d", 2)
+    ev = ex._make_evaluator("Walker-v0", pol.bodies("train"), SMOKE, 1, "cpu")
+    want = ev.evaluate(rounded, norm, stochastic=True, iteration=SMOKE.iterations).mean(axis=1)
+    ev.env.close()
+    df = P.evaluate(pol, "Walker-v0", "train", stochastic=True, seed=ev.stochastic_seed(SMOKE.iterations),
+                    max_steps=SMOKE.eval_max_steps)
+    assert np.array_equal(df["return"].to_numpy(), want)
+    rows = pd.read_csv(run / "results" / "train" / "Walker-v0" / "hm-d" / "seed0.csv")
+    last = rows[rows.iteration == SMOKE.iterations].sort_values("body")["eval_return_stochastic"].to_numpy()
+    assert np.allclose(df["return"].to_numpy(), last, atol=2e-3)
+
+
+def test_policy_path_has_a_robots_level(tmp_path):
+    assert ex.policy_path(tmp_path, "quick", "Walker-v0", "hm-d", 1, True, robots="hmlib") == \
+        tmp_path / "policies" / "quick" / "hmlib" / "Walker-v0" / "hm-d" / "seed1-finetune.pt"
+    # default: the task's default set, resolved like the runs (paper where the task has it)
+    assert ex.policy_path(tmp_path, "cpu", "Walker-v0", "hm-d", 0).parent.parent.parent.name == "paper"
+    assert ex.policy_path(tmp_path, "cpu", "Catcher-v0", "hm-d", 0).parent.parent.parent.name == "hmlib"
+    with pytest.raises(ValueError, match="no paper robot set"):
+        ex.policy_path(tmp_path, "cpu", "Catcher-v0", "hm-d", 0, robots="paper")
+
+
+def test_gallery_and_notebook_gallery_keep_to_one_robot_set(tmp_path):
+    from hmlib import results as R
+
+    res = tmp_path / "results"
+    fake_policy(res, "Walker-v0", "hm-d", robots="paper")
+    hm = fake_policy(res, "Walker-v0", "hm-d", robots="hmlib")
+    assert P.load(hm).robots == "hmlib" and P.load(hm).identity["robots"] == "hmlib"
+    assert [f[-1] for f in G.find_policies(res, "smoke", robots="hmlib")] == [hm]
+    assert len(G.find_policies(res, "smoke")) == 1                    # default: Walker-v0's paper set
+    gifs = G.make_gallery(res, tmp_path / "fig", "smoke", robots="hmlib", max_steps=5, quiet=True)
+    assert [g.name for g in gifs] == ["Walker-v0_hm-d_seed0_smoke_hmlib.gif"]
+    params = R.check_params("smoke", ["Walker-v0"], ["hm-d"], None, res, tmp_path / "fig2", robots="hmlib")
+    assert [g.name for g in G.for_notebook(params, finetune=False, max_steps=5)] == [gifs[0].name]
+
+
+@pytest.fixture(scope="module")
+def body_run(tmp_path_factory):
+    """A smoke train + transfer run with per-body statistics on the generated robots."""
+    tmp = tmp_path_factory.mktemp("body_run")
+    kw = dict(profile="smoke", results_dir=tmp / "results", checkpoint_dir=tmp / "ck", threads=1, progress=False,
+              robots="hmlib", overrides=["node_stats=body"])
+    ex.train("Walker-v0", "hm-d", 0, **kw)
+    ex.transfer("Walker-v0", "hm-d", 0, **kw)
+    return tmp
+
+
+def test_override_profile_and_robots_export_evaluate_and_gallery(body_run, tmp_path, capsys):
+    name = "smoke+node_stats=body"
+    train_p = ex.policy_path(body_run / "results", name, "Walker-v0", "hm-d", 0, robots="hmlib")
+    ft_p = ex.policy_path(body_run / "results", name, "Walker-v0", "hm-d", 0, True, robots="hmlib")
+    assert train_p == body_run / "results" / "policies" / name / "hmlib" / "Walker-v0" / "hm-d" / "seed0.pt"
+    pol, ft = P.load(train_p), P.load(ft_p)
+    assert (pol.profile, pol.robots, ft.robots) == (name, "hmlib", "hmlib")
+    assert pol.obs_norm.node_stats == "body" and pol.obs_norm.n_bodies == SMOKE.n_train_bodies
+    assert ft.obs_norm.n_bodies == SMOKE.n_unseen_bodies
+    # own bodies: the run's statistics, the run's numbers (bf16 weights: close)
+    ck = ex.load_checkpoint(ex.checkpoint_path(body_run / "ck", name, "Walker-v0", "hm-d", 0, "hmlib") / "latest.pt")
+    rounded, norm = _rounded_model(ck, "hm-d", 2)
+    ev = ex._make_evaluator("Walker-v0", pol.bodies("train"), SMOKE, 1, "cpu")
+    want = ev.evaluate(rounded, norm).mean(axis=1)
+    ev.env.close()
+    df = P.evaluate(pol, "Walker-v0", "train", max_steps=SMOKE.eval_max_steps)
+    assert np.array_equal(df["return"].to_numpy(), want) and set(df["robots"]) == {"hmlib"}
+    # other bodies: statistics gathered from the frozen policy, repeatable; act() refuses them
+    a = P.evaluate(pol, "Walker-v0", "unseen", max_steps=10)
+    assert np.array_equal(a["return"], P.evaluate(pol, "Walker-v0", "unseen", max_steps=10)["return"])
+    assert np.isfinite(P.evaluate(ft, "Walker-v0", "train", max_steps=5)["return"]).all()
+    nodes, glob = _random_obs(pol.bodies("unseen")[:1], 2)
+    with pytest.raises(ValueError, match="node_stats=body"):
+        pol.act(nodes, glob, pol.bodies("unseen")[:1])
+    assert pol.act(*_random_obs(pol.bodies("train")[:2], 2), pol.bodies("train")[:2]).shape == (2, 25)
+    # the commands with the override profile and the robot set
+    res = tmp_path / "results"
+    assert main(["export", "--task", "Walker-v0", "--method", "hm-d", "--profile", "smoke", "--set",
+                 "node_stats=body", "--robots", "hmlib", "--results-dir", str(res), "--checkpoint-dir",
+                 str(body_run / "ck")]) == 0
+    assert ex.policy_path(res, name, "Walker-v0", "hm-d", 0, robots="hmlib").is_file()
+    assert main(["evaluate", "--task", "Walker-v0", "--method", "hm-d", "--profile", name, "--robots", "hmlib",
+                 "--results-dir", str(res), "--max-steps", "5"]) == 0
+    assert "hmlib robots" in capsys.readouterr().out
+    assert main(["evaluate", "--task", "Walker-v0", "--method", "hm-d", "--profile", name,
+                 "--results-dir", str(res), "--max-steps", "5"]) == 2   # default set (paper): not exported
+    assert "no such policy file" in capsys.readouterr().err
+    assert main(["gallery", "--profile", name, "--robots", "hmlib", "--results-dir", str(res), "--figures-dir",
+                 str(tmp_path / "fig"), "--max-steps", "5", "--finetune", "no"]) == 0
+    assert [p.name for p in (tmp_path / "fig" / "gallery").glob("*.gif")] == \
+        [f"Walker-v0_hm-d_seed0_{name}_hmlib.gif"]
