@@ -7,15 +7,22 @@ WORKERS ?= 2
 THREADS ?= 2
 NB      ?=
 NB_ONLY := $(if $(NB),--only $(NB))
+EXECUTOR ?= local
+DEVICE   ?= cpu
+RERUN    ?=
+SLURM_ARGS ?=
+SWEEP    := $(PY) -m hmlib sweep --profile $(PROFILE) --workers $(WORKERS) --executor $(EXECUTOR) --device $(DEVICE) $(if $(RERUN),--rerun) $(SLURM_ARGS)
 export OMP_NUM_THREADS ?= $(THREADS)
 export HMLIB_THREADS ?= $(THREADS)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup test smoke reproduce figures clean
+.PHONY: help setup test smoke reproduce plan submit status figures clean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
 	@echo "  variables: PROFILE=$(PROFILE) (smoke|cpu|paper)  WORKERS=$(WORKERS)  THREADS=$(THREADS)  NB=(one notebook, e.g. 01)"
+	@echo "             EXECUTOR=$(EXECUTOR) (local|slurm|submitit-local)  DEVICE=$(DEVICE) (cpu|cuda)  RERUN=1 (start complete runs over)"
+	@echo "             SLURM_ARGS='--partition P --time HH:MM:SS --cpus N --gpus N --mem 16G --account A --qos Q --slurm KEY=VALUE'"
 
 $(VENV)/.installed: environment.txt
 	$(PYTHON) -m venv $(VENV)
@@ -30,12 +37,21 @@ setup: $(VENV)/.installed ## create .venv from environment.txt (once)
 test: setup ## run the test suite (fails when no test ran)
 	$(PY) -m pytest -q tests
 
-smoke: setup ## the whole chain at the smoke profile (minutes)
+smoke: setup ## the whole chain at the smoke profile (minutes); same variables as reproduce
 	$(MAKE) reproduce PROFILE=smoke
 
-reproduce: setup ## run the experiments at PROFILE, then every notebook (resumable: rerun to continue)
-	$(PY) -m hmlib sweep --profile $(PROFILE) --workers $(WORKERS)
+reproduce: setup ## print the plan, run what the results lack at PROFILE (EXECUTOR, DEVICE), then every notebook
+	$(SWEEP)
 	$(PY) -m hmlib notebooks --profile $(PROFILE) --run $(NB_ONLY)
+
+plan: setup ## print what reproduce would run and its estimated hours, run nothing
+	$(SWEEP) --dry-run
+
+submit: setup ## EXECUTOR=slurm: submit the jobs and return (ids printed); then make status, make figures
+	$(SWEEP) --detach
+
+status: setup ## per chain: done / running / failed (with its log) / not started
+	$(PY) -m hmlib sweep --profile $(PROFILE) --status
 
 figures: setup ## regenerate every figure from results/ only (no training); NB=01 for one notebook
 	$(PY) -m hmlib notebooks --profile $(PROFILE) $(NB_ONLY)

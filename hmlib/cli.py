@@ -15,7 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("hmlib.experiments", "train one (task, method, seed) run"),
     "transfer": ("hmlib.experiments", "zero-shot + fine-tuning of a trained run on the unseen bodies"),
     "attention": ("hmlib.experiments", "attention matrices and stable rank over a Pusher rollout"),
-    "sweep": ("hmlib.experiments", "the grid of runs, resumable, several workers"),
+    "sweep": ("hmlib.sweep", "the grid of runs: plan, then run here (process pool) or on Slurm (submitit)"),
     "robots": ("hmlib.robots", "sample, screen and select the robot sets"),
     "params": ("hmlib.bench.model", "parameter counts of every method"),
     "notebooks": ("hmlib.notebooks", "execute the notebooks with papermill"),

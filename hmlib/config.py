@@ -152,6 +152,27 @@ SMOKE = Profile(
 
 PROFILES: dict[str, Profile] = {p.name: p for p in (SMOKE, CPU, PAPER)}
 
+# The one table `sweep` plans with (its plan's estimated hours; hmlib.sweep.stage_seconds):
+# (profile, method) -> (seconds per PPO iteration, seconds per deterministic evaluation of the 15
+# training bodies), Walker-v0, 1 thread unless noted. MEASURED, not modelled: rerun
+#   python -m hmlib bench train --profile P --method M --threads 1     (seconds_per_iteration, eval_s)
+# on an idle machine and update the row. cpu: idle 2-core x86-64 VM, 2026-12-14 (README "Profiles").
+# paper hm-d: 233 s per iteration with 2 threads (issue 10; its evaluation is the cpu profile's: same
+# bodies, same episode length). smoke amorpheus: wall_s of the test runs (tests/test_sweep.py, 1 thread,
+# loaded 2-core VM, 2026-12-16; 3 bodies, evaluation capped at 20 steps: 0.4 s, i.e. 2.0 s per 15 bodies).
+# A (profile, method) missing here is estimated from the profile's hm-d row scaled by the method's
+# cpu-profile ratio to hm-d, and marked "~" in the plan.
+MEASURED_COST: dict[tuple[str, str], tuple[float, float]] = {
+    ("cpu", "hm-d"): (16.7, 4.5),
+    ("cpu", "hm-n"): (20.4, 5.4),
+    ("cpu", "metamorph"): (50.1, 8.4),
+    ("cpu", "amorpheus"): (14.5, 3.9),
+    ("paper", "hm-d"): (233.0, 4.5),
+    ("smoke", "amorpheus"): (0.4, 2.0),
+}
+STAGE_STARTUP_S: float = 15.0
+"""Seconds each stage's process spends starting (imports, Taichi start-up, kernel cache)."""
+
 
 def get_profile(name: str) -> Profile:
     """The profile called ``name`` (ValueError listing the known ones otherwise)."""

@@ -12,9 +12,10 @@ Python API (the CLI commands ``train``, ``transfer``, ``attention``, ``sweep`` c
 - :func:`attention`: a deterministic rollout of a trained policy on one body; per step one layer's
   attention (heads averaged, edge types summed: [25, 25]) and its stable rank
   ``||A||_F^2 / ||A||_2^2``; CSV + NPZ under ``<results>/attention/<task>/<method>/``.
-- :func:`sweep`: every (task, method, seed) chain train -> transfer (-> attention for Pusher/HM),
-  each command in its own subprocess with its thread counts set; complete stages are skipped,
-  incomplete ones resumed.
+- :func:`sweep`: the grid of chains, planned, run locally or on Slurm (lives in :mod:`hmlib.sweep`).
+
+``device`` ("cpu" | "cuda", :mod:`hmlib.device`) selects both the simulator's Taichi arch and
+torch's device.
 
 Results CSV columns: :data:`RESULT_COLUMNS` (one row per evaluation and body; ``eval_return`` is
 the mean over that body's evaluation episodes: 1, or ``catcher_eval_episodes`` on Catcher-v0).
@@ -36,7 +37,6 @@ import io
 import json
 import os
 import random
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -48,6 +48,7 @@ import numpy as np
 import hmlib
 from hmlib.analysis import stable_rank  # noqa: F401  (re-exported: sr(A) = ||A||_F^2 / ||A||_2^2)
 from hmlib.config import PROFILES, Profile, get_profile, threads_from_env
+from hmlib.device import add_device_argument, check_device, sim_arch
 
 RESULT_COLUMNS: tuple[str, ...] = ("task", "method", "seed", "profile", "phase", "iteration", "env_steps",
                                    "body", "split", "eval_return", "wall_s", "version")
@@ -388,7 +389,7 @@ def _with_iterations(prof: Profile, iterations: int | None) -> Profile:
 
 def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_dir: str | Path = "results",
           checkpoint_dir: str | Path = "checkpoints", resume: bool = False, overwrite: bool = False,
-          threads: int | None = None, device: str = "cpu", arch: str = "cpu", progress: bool = True,
+          threads: int | None = None, device: str = "cpu", progress: bool = True,
           iterations: int | None = None) -> Path:
     """Train one (task, method, seed) run at ``profile``; returns the results CSV path.
 
@@ -396,6 +397,7 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
     from hmlib.ppo import PPOTrainer
 
     prof = _with_iterations(validate(task, method, seed, profile), iterations)
+    arch = sim_arch(check_device(device))
     n_threads = _setup_threads(threads, prof)
     ck = checkpoint_path(checkpoint_dir, prof.name, task, method, seed)
     stage = _Stage("train", "train", "train", result_path(results_dir, "train", task, method, seed),
@@ -432,7 +434,7 @@ def _close(*envs: Any) -> None:
 
 def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", results_dir: str | Path = "results",
              checkpoint_dir: str | Path = "checkpoints", resume: bool = False, overwrite: bool = False,
-             source: str = "latest", threads: int | None = None, device: str = "cpu", arch: str = "cpu",
+             source: str = "latest", threads: int | None = None, device: str = "cpu",
              progress: bool = True, iterations: int | None = None) -> Path:
     """Zero-shot + fine-tuning of a complete training run on the unseen bodies; returns the CSV path.
 
@@ -444,6 +446,7 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     prof = _with_iterations(validate(task, method, seed, profile), iterations)
     if source not in ("latest", "best"):
         raise ValueError(f"source must be 'latest' or 'best', got {source!r}")
+    arch = sim_arch(check_device(device))
     n_threads = _setup_threads(threads, prof)
     ck = checkpoint_path(checkpoint_dir, prof.name, task, method, seed)
     stage = _Stage("finetune", "finetune", "unseen", result_path(results_dir, "transfer", task, method, seed),
@@ -489,7 +492,7 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
 def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, profile: str = "cpu",
               results_dir: str | Path = "results", checkpoint_dir: str | Path = "checkpoints", body: int = 0,
               split: str = "train", layer: int = -1, net: str = "actor", source: str = "best",
-              max_steps: int | None = None, threads: int | None = None, arch: str = "cpu",
+              max_steps: int | None = None, threads: int | None = None, device: str = "cpu",
               iterations: int | None = None) -> Path:
     """Deterministic rollout of a trained policy on one body with per-step attention; returns the CSV.
 
@@ -507,6 +510,7 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
         raise ValueError(f"net must be 'actor' or 'critic', got {net!r}")
     if source not in ("latest", "best"):
         raise ValueError(f"source must be 'latest' or 'best', got {source!r}")
+    arch = sim_arch(check_device(device))
     n_threads = _setup_threads(threads, prof)
     ck = checkpoint_path(checkpoint_dir, prof.name, task, method, seed)
     src = ck / f"{source}.pt"
@@ -518,17 +522,17 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
     trained = load_checkpoint(src)
     _check_identity(trained, _ident("train", task, method, seed, prof,
                                     robot_bodies(task, "train", prof.n_train_bodies)), src)
-    from hmlib.ppo import ObsNormalizer, cell_masks, deterministic_action
+    from hmlib.ppo import ObsNormalizer, _to_device, cell_masks, deterministic_action
 
     the_body = robot_bodies(task, split, n_bodies)[body]
     _seed_everything(seed)
     env = make_vecenv(task, [the_body], 1, EVAL_SEED, n_threads, arch)
-    model = build_model(method, env.global_dim, prof.model_overrides)
+    model = build_model(method, env.global_dim, prof.model_overrides).to(device)
     model.load_state_dict(trained["trainer"]["model"])
     model.eval()
     obs_norm = ObsNormalizer(env.global_dim)
     obs_norm.load_state_dict(trained["trainer"]["obs_norm"])
-    graph = model.graphs([the_body])[torch.zeros(1, dtype=torch.long)]
+    graph = _to_device(model.graphs([the_body]), torch.device(device))[torch.zeros(1, dtype=torch.long, device=device)]
     mask = cell_masks([the_body])
     limit = int(env.max_episode_steps)
     steps = limit if max_steps is None else min(int(max_steps), limit)
@@ -541,9 +545,10 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
     with torch.no_grad():
         for _t in range(steps):
             n, g = obs_norm.normalize(obs.nodes, obs.globals, mask)
+            n, g = n.to(device), g.to(device)
             maps = model.attention(n, g, graph, net=net)
             n_layers = len(maps)
-            a = maps[layer][0].double()                    # [heads, 25, 25]
+            a = maps[layer][0].double().cpu()              # [heads, 25, 25]
             a = a.mean(dim=0) if a.dim() == 3 else a       # [25, 25]
             mats.append(a.numpy())
             ranks.append(float(stable_rank(a.numpy())))
@@ -551,7 +556,7 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
             if has_package:
                 package.append(np.asarray(env.object_positions("package", 0), dtype=np.float64))
             action = deterministic_action(model, n, g, graph)
-            obs, reward, terminated, truncated, _ = env.step(action.numpy().astype(np.float64))
+            obs, reward, terminated, truncated, _ = env.step(action.cpu().numpy().astype(np.float64))
             rewards.append(float(np.asarray(reward)[0]))
             if bool(np.asarray(terminated)[0] or np.asarray(truncated)[0]):
                 break
@@ -592,95 +597,11 @@ def _robot_positions(env: Any, obs: Any) -> np.ndarray:
 # ----------------------------------------------------------------------------- sweep
 
 
-def _stage_complete(ck: Path, name: str) -> bool:
-    st = read_status(ck / f"{name}.json")
-    return bool(st and st.get("complete"))
+def sweep(*args: Any, **kwargs: Any) -> int:
+    """The grid of runs: :func:`hmlib.sweep.sweep` (kept here for callers of ``experiments.sweep``)."""
+    from hmlib.sweep import sweep as _sweep
 
-
-def sweep(profile: str = "cpu", tasks: Sequence[str] | None = None, methods: Sequence[str] | None = None,
-          seeds: Sequence[int] | None = None, workers: int = 1, threads: int | None = None,
-          stages: Sequence[str] = ("train", "transfer", "attention"), results_dir: str | Path = "results",
-          checkpoint_dir: str | Path = "checkpoints", progress: bool = True, dry_run: bool = False) -> int:
-    """Run the grid; returns the number of failed chains (0 = all done).
-
-    A chain is train -> transfer -> attention (attention only for Pusher-v0 and HM methods) of one
-    (task, method, seed); chains run in up to ``workers`` parallel subprocess streams, each command
-    with HMLIB_THREADS / OMP_NUM_THREADS = max(1, threads // workers). Logs go next to the
-    checkpoints (``<ckpt>/<stage>.log``)."""
-    from concurrent.futures import ThreadPoolExecutor, as_completed
-
-    from tqdm.auto import tqdm
-
-    prof = get_profile(profile)
-    tasks = list(tasks or hmlib.TASKS)
-    methods = list(methods or hmlib.METHODS)
-    seeds = list(prof.seeds if seeds is None else seeds)
-    for t in tasks:
-        for m in methods:
-            for s in seeds:
-                validate(t, m, s, profile)
-    bad = [s for s in stages if s not in ("train", "transfer", "attention")]
-    if bad:
-        raise ValueError(f"unknown stage(s) {bad}; known: train, transfer, attention")
-    if int(workers) < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
-    total_threads = int(threads) if threads else threads_from_env(prof.threads)
-    per_run = max(1, total_threads // int(workers))
-    env = dict(os.environ, HMLIB_THREADS=str(per_run), OMP_NUM_THREADS=str(per_run),
-               MKL_NUM_THREADS=str(per_run), OPENBLAS_NUM_THREADS=str(per_run), PYTHONUNBUFFERED="1")
-    common = ["--profile", prof.name, "--results-dir", str(results_dir), "--checkpoint-dir", str(checkpoint_dir),
-              "--threads", str(per_run), "--no-progress"]
-    chains = [(t, m, s) for t in tasks for m in methods for s in seeds]
-
-    def plan(t: str, m: str, s: int) -> list[tuple[str, list[str]]]:
-        ck = checkpoint_path(checkpoint_dir, prof.name, t, m, s)
-        cmds = []
-        base = ["--task", t, "--method", m, "--seed", str(s)] + common
-        if "train" in stages and not _stage_complete(ck, "train"):
-            cmds.append(("train", ["train"] + base + ["--resume"]))
-        if "transfer" in stages and not _stage_complete(ck, "finetune"):
-            cmds.append(("transfer", ["transfer"] + base + ["--resume"]))
-        if "attention" in stages and t == "Pusher-v0" and m in HM_METHODS \
-                and not result_path(results_dir, "attention", t, m, s, "npz").exists():
-            cmds.append(("attention", ["attention"] + base))
-        return cmds
-
-    def run_chain(t: str, m: str, s: int) -> tuple[tuple[str, str, int], str | None]:
-        ck = checkpoint_path(checkpoint_dir, prof.name, t, m, s)
-        ck.mkdir(parents=True, exist_ok=True)
-        for name, cmd in plan(t, m, s):
-            with open(ck / f"{name}.log", "a") as log:
-                log.write(f"\n$ python -m hmlib {' '.join(cmd)}\n")
-                log.flush()
-                rc = subprocess.call([sys.executable, "-m", "hmlib"] + cmd, stdout=log, stderr=subprocess.STDOUT,
-                                     env=env)
-            if rc != 0:
-                return (t, m, s), f"{name} failed (exit {rc}); see {ck / (name + '.log')}"
-        return (t, m, s), None
-
-    todo = [c for c in chains if plan(*c)]
-    print(f"sweep {prof.name}: {len(chains)} chains, {len(chains) - len(todo)} complete, {len(todo)} to run, "
-          f"{workers} worker(s) x {per_run} thread(s)")
-    if dry_run:
-        for c in todo:
-            for name, cmd in plan(*c):
-                print("  python -m hmlib " + " ".join(cmd))
-        return 0
-    failures: list[str] = []
-    with ThreadPoolExecutor(max_workers=int(workers)) as pool, \
-            tqdm(total=len(todo), desc=f"sweep {prof.name}", disable=not progress) as bar:
-        futures = [pool.submit(run_chain, *c) for c in todo]
-        for fut in as_completed(futures):
-            (t, m, s), err = fut.result()
-            bar.update(1)
-            if err:
-                failures.append(f"{t} {m} seed{s}: {err}")
-                tqdm.write(f"FAILED {t} {m} seed{s}: {err}")
-            else:
-                tqdm.write(f"done {t} {m} seed{s}")
-    for f in failures:
-        print("FAILED", f, file=sys.stderr)
-    return len(failures)
+    return _sweep(*args, **kwargs)
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -704,24 +625,14 @@ def _pos_int(text: str) -> int:
 
 
 def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
-    """Options of ``train`` / ``transfer`` / ``attention`` / ``sweep``."""
+    """Options of ``train`` / ``transfer`` / ``attention`` (``sweep``: :mod:`hmlib.sweep`)."""
     parser.add_argument("--profile", default="cpu", choices=list(PROFILES), help="protocol profile (default cpu)")
     parser.add_argument("--results-dir", default="results", help="results root (default results/)")
     parser.add_argument("--checkpoint-dir", default="checkpoints", help="checkpoint root (default checkpoints/)")
     parser.add_argument("--threads", type=_pos_int, default=None,
                         help="torch/Taichi threads per run (default env HMLIB_THREADS or 2)")
-    parser.add_argument("--arch", default="cpu", choices=["cpu", "cuda"], help="simulator backend")
+    add_device_argument(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-    if command == "sweep":
-        parser.add_argument("--tasks", nargs="+", default=None, choices=list(hmlib.TASKS), help="default: all 5")
-        parser.add_argument("--methods", nargs="+", default=None, choices=list(KNOWN_METHODS),
-                            help="default: " + " ".join(hmlib.METHODS))
-        parser.add_argument("--seeds", nargs="+", type=_nonneg_int, default=None, help="default: the profile's")
-        parser.add_argument("--workers", type=_pos_int, default=1, help="parallel runs (threads are split)")
-        parser.add_argument("--stages", nargs="+", default=["train", "transfer", "attention"],
-                            choices=["train", "transfer", "attention"])
-        parser.add_argument("--dry-run", action="store_true", help="print the commands that would run")
-        return
     parser.add_argument("--task", required=command != "attention", default="Pusher-v0" if command == "attention"
                         else None, choices=list(hmlib.TASKS))
     parser.add_argument("--method", required=command != "attention", default="hm-d" if command == "attention"
@@ -733,7 +644,6 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
         parser.add_argument("--resume", action="store_true",
                             help="continue from the latest checkpoint if there is one (a complete run is skipped)")
         parser.add_argument("--overwrite", action="store_true", help="discard this profile's checkpoint and rows")
-        parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     if command == "transfer":
         parser.add_argument("--source", default="latest", choices=["latest", "best"],
                             help="trained weights to transfer (default latest = final)")
@@ -750,23 +660,17 @@ def run(args: argparse.Namespace) -> int:
     """Dispatch a parsed command; ValueError -> message on stderr, exit 2."""
     cmd = getattr(args, "_command", None) or args.command
     common = dict(profile=args.profile, results_dir=args.results_dir, checkpoint_dir=args.checkpoint_dir,
-                  threads=args.threads, arch=args.arch, iterations=getattr(args, "iterations", None))
+                  threads=args.threads, device=args.device, iterations=getattr(args, "iterations", None))
     try:
         if cmd == "train":
             train(args.task, args.method, args.seed, resume=args.resume, overwrite=args.overwrite,
-                  device=args.device, progress=not args.no_progress, **common)
+                  progress=not args.no_progress, **common)
         elif cmd == "transfer":
             transfer(args.task, args.method, args.seed, resume=args.resume, overwrite=args.overwrite,
-                     source=args.source, device=args.device, progress=not args.no_progress, **common)
+                     source=args.source, progress=not args.no_progress, **common)
         elif cmd == "attention":
             attention(args.task, args.method, args.seed, body=args.body, split=args.split, layer=args.layer,
                       net=args.net, source=args.source, max_steps=args.max_steps, **common)
-        elif cmd == "sweep":
-            common.pop("arch")
-            common.pop("iterations")
-            failed = sweep(tasks=args.tasks, methods=args.methods, seeds=args.seeds, workers=args.workers,
-                           stages=args.stages, progress=not args.no_progress, dry_run=args.dry_run, **common)
-            return 1 if failed else 0
         else:
             raise ValueError(f"unknown command {cmd!r}")
     except ValueError as exc:

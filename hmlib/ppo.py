@@ -457,7 +457,8 @@ class PPOTrainer:
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "obs_norm": self.obs_norm.state_dict(), "reward_scaler": self.reward_scaler.state_dict(),
                 "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
-                "iteration": self.iteration, "env_steps": self.env_steps}
+                "iteration": self.iteration, "env_steps": self.env_steps,
+                **({"cuda_rng": torch.cuda.get_rng_state(self.device)} if self.device.type == "cuda" else {})}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.model.load_state_dict(state["model"])
@@ -466,6 +467,8 @@ class PPOTrainer:
         self.reward_scaler.load_state_dict(state["reward_scaler"])
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
+        if "cuda_rng" in state and self.device.type == "cuda":  # actions are sampled on the GPU there
+            torch.cuda.set_rng_state(state["cuda_rng"], self.device)
         self.iteration = int(state["iteration"])
         self.env_steps = int(state["env_steps"])
 

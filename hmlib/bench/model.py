@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--seconds", type=float, default=3.0, help="measuring time per phase")
     parser.add_argument("--warmup", type=int, default=3, help="untimed iterations per phase")
     parser.add_argument("--seed", type=int, default=0)
+    from hmlib.device import add_device_argument
+
+    add_device_argument(parser)
 
 
 def param_table(global_dim: int = 2) -> list[dict[str, Any]]:
@@ -70,24 +73,30 @@ def _timed(fn, warmup: int, seconds: float) -> tuple[float, float, float, int]:
 
 
 def bench(method: str, batch: int = 170, infer_batch: int = 240, global_dim: int = 2, bodies: int = 15,
-          seconds: float = 3.0, warmup: int = 3, seed: int = 0) -> dict[str, Any]:
-    """One benchmark row (see the module docstring)."""
+          seconds: float = 3.0, warmup: int = 3, seed: int = 0, device: str = "cpu") -> dict[str, Any]:
+    """One benchmark row (see the module docstring); ``device`` "cpu" or "cuda" (:mod:`hmlib.device`)."""
+    from hmlib.device import check_device
+    from hmlib.ppo import _to_device
+
     if batch < 1 or infer_batch < 1 or bodies < 1:
         raise ValueError("batch, infer-batch and bodies must be >= 1")
+    dev = torch.device(check_device(device))
     torch.manual_seed(seed)
     rng = random.Random(seed)
-    ac = build(method, global_dim)
-    graphs = ac.graphs([sample_body(rng) for _ in range(bodies)])
+    ac = build(method, global_dim).to(dev)
+    graphs = _to_device(ac.graphs([sample_body(rng) for _ in range(bodies)]), dev)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     gen = np.random.default_rng(seed)
     opt = torch.optim.Adam(ac.parameters(), lr=1e-4, eps=1e-5)
 
     def data(n: int):
         ids = gen.integers(0, bodies, n)
-        return (torch.randn(n, 25, 8), torch.randn(n, global_dim), ids)
+        return (torch.randn(n, 25, 8).to(dev), torch.randn(n, global_dim).to(dev),
+                torch.as_tensor(ids, device=dev) if dev.type != "cpu" else ids)
 
     train_data = [data(batch) for _ in range(4)]
-    actions = torch.randn(batch, 25)
-    adv, ret = torch.randn(batch), torch.randn(batch)
+    actions = torch.randn(batch, 25).to(dev)
+    adv, ret = torch.randn(batch).to(dev), torch.randn(batch).to(dev)
     state = {"i": 0}
 
     def train_step() -> None:
@@ -100,6 +109,7 @@ def bench(method: str, batch: int = 170, infer_batch: int = 240, global_dim: int
         loss.backward()
         torch.nn.utils.clip_grad_norm_(ac.parameters(), 0.5)
         opt.step()
+        sync()
 
     inodes, iglob, iids = data(infer_batch)
     igraph = graphs[iids]
@@ -107,6 +117,7 @@ def bench(method: str, batch: int = 170, infer_batch: int = 240, global_dim: int
     @torch.no_grad()
     def infer_step() -> None:
         ac.act(inodes, iglob, igraph)
+        sync()
 
     t_train, b_train, c_train, n_train = _timed(train_step, warmup, seconds)
     t_inf, b_inf, c_inf, n_inf = _timed(infer_step, warmup, seconds)
@@ -117,7 +128,7 @@ def bench(method: str, batch: int = 170, infer_batch: int = 240, global_dim: int
             "best_train_samples_per_s": round(batch / b_train, 1),
             "best_infer_samples_per_s": round(infer_batch / b_inf, 1),
             "train_cpu_ms_per_step": round(1e3 * c_train, 2), "infer_cpu_ms_per_step": round(1e3 * c_inf, 2),
-            "threads": torch.get_num_threads(),
+            "threads": torch.get_num_threads(), "device": dev.type,
             "global_dim": global_dim, "bodies": bodies, "torch": torch.__version__,
             "iters": [n_train, n_inf]}
 
@@ -133,6 +144,6 @@ def run(args: argparse.Namespace) -> int:
                           "params": {r["method"]: r["params"] for r in rows}}))
         return 0
     row = bench(args.method, args.batch, args.infer_batch, args.global_dim, args.bodies, args.seconds,
-                args.warmup, args.seed)
+                args.warmup, args.seed, getattr(args, "device", "cpu"))
     print(json.dumps(row))
     return 0

@@ -31,7 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--warmup", type=int, default=10, help="untimed env steps before timing")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default HMLIB_THREADS or 2)")
-    parser.add_argument("--arch", default="cpu", choices=("cpu", "cuda"))
+    from hmlib.device import add_device_argument
+
+    add_device_argument(parser)
     parser.add_argument("--scope", default="engine", choices=("engine", "vecenv"),
                         help="engine: Engine.step alone; vecenv: VecEnv.step with task logic")
     parser.add_argument("--bodies", type=int, default=None, help="distinct bodies (default: batch)")
@@ -50,7 +52,7 @@ def _bench_engine(args: argparse.Namespace, bodies: list[np.ndarray]) -> tuple[l
 
     scenes = [build_scene(args.task, bodies[e % len(bodies)]) for e in range(args.batch)]
     t0 = time.perf_counter()
-    eng = Engine(scenes, arch=args.arch, threads=args.threads)
+    eng = Engine(scenes, arch=args.device, threads=args.threads)
     rng = np.random.default_rng(args.seed)
     acts = rng.uniform(0.6, 1.6, size=(args.warmup + args.steps, args.batch, eng.max_actuators))
     resets = 0
@@ -89,7 +91,7 @@ def _bench_vecenv(args: argparse.Namespace, bodies: list[np.ndarray]) -> tuple[l
 
     t0 = time.perf_counter()
     env = VecEnv(args.task, bodies, copies=max(1, args.batch // len(bodies)), seed=args.seed,
-                 arch=args.arch, threads=args.threads)
+                 arch=args.device, threads=args.threads)
     env.reset(seed=args.seed)
     rng = np.random.default_rng(args.seed)
     E = env.num_envs
@@ -115,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("batch, steps and repeats must be >= 1 and warmup >= 0")
     from hmlib.sim import backend
 
-    backend.init(args.arch, args.threads)
+    backend.init(args.device, args.threads)
     threads = backend.current()[1]
     n_bodies = args.bodies or args.batch
     if args.scope == "vecenv" and args.batch % n_bodies:
@@ -124,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     rates, extra = (_bench_engine if args.scope == "engine" else _bench_vecenv)(args, bodies)
     for i, r in enumerate(rates):
         print(f"repeat {i}: {r:,.0f} env-steps/s")
-    result = {"task": args.task, "batch": args.batch, "threads": threads, "arch": args.arch,
+    result = {"task": args.task, "batch": args.batch, "threads": threads, "arch": args.device,
               "steps": args.steps, "scope": args.scope, "bodies": n_bodies,
               "env_steps_per_s": round(statistics.median(rates), 1),
               "per_repeat": [round(r, 1) for r in rates],

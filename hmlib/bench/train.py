@@ -34,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch/Taichi threads (default HMLIB_THREADS or 2)")
     parser.add_argument("--no-eval", action="store_true", help="skip timing one evaluation")
     parser.add_argument("--seed", type=int, default=0)
+    from hmlib.device import add_device_argument
+
+    add_device_argument(parser)
 
 
 def _bodies(task: str, n: int, split: str = "train") -> tuple[list[np.ndarray], str]:
@@ -53,21 +56,27 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
+    from hmlib.device import check_device, sim_arch
     from hmlib.experiments import build_model, make_vecenv, _make_evaluator
     from hmlib.ppo import PPOTrainer, set_threads
 
     prof = get_profile(args.profile)
     if args.iterations < 1:
         raise SystemExit("error: --iterations must be >= 1")
+    try:
+        device = check_device(args.device)
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    arch = sim_arch(device)
     threads = int(args.threads) if args.threads else threads_from_env(prof.threads)
     os.environ["HMLIB_THREADS"] = str(threads)
     set_threads(threads)
     torch.manual_seed(args.seed)
     bodies, source = _bodies(args.task, prof.n_train_bodies)
     cfg = prof.ppo
-    env = make_vecenv(args.task, bodies, cfg.n_envs, args.seed, threads)
-    model = build_model(args.method, env.global_dim, dict(prof.model_overrides))
-    trainer = PPOTrainer(env, model, bodies, cfg, seed=args.seed)
+    env = make_vecenv(args.task, bodies, cfg.n_envs, args.seed, threads, arch)
+    model = build_model(args.method, env.global_dim, dict(prof.model_overrides)).to(device)
+    trainer = PPOTrainer(env, model, bodies, cfg, seed=args.seed, device=device)
     trainer.reset_envs(args.seed)
     # warm-up: compile the simulator kernels and touch every code path once
     from dataclasses import replace
@@ -91,10 +100,10 @@ def run(args: argparse.Namespace) -> int:
     spi = (rollout_s + update_s) / n_iter
     eval_s = 0.0
     if not args.no_eval:
-        ev = _make_evaluator(args.task, bodies, prof, threads, "cpu")
-        ev.evaluate(model, trainer.obs_norm)  # warm-up compile
+        ev = _make_evaluator(args.task, bodies, prof, threads, arch)
+        ev.evaluate(model, trainer.obs_norm, device)  # warm-up compile
         t0 = time.perf_counter()
-        ev.evaluate(model, trainer.obs_norm)
+        ev.evaluate(model, trainer.obs_norm, device)
         eval_s = time.perf_counter() - t0
     n_evals = prof.iterations // prof.eval_interval + 1
     n_evals_ft = prof.finetune_iterations // prof.eval_interval + 1
@@ -112,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
         "update_s": round(update_s / n_iter, 3), "eval_s": round(eval_s, 3),
         "est_train_hours": round(train_h, 4), "est_transfer_hours": round(transfer_h, 4),
         "est_run_hours": round(train_h + transfer_h, 4),
-        "threads": threads, "torch": torch.__version__, "version": hmlib.__version__,
+        "threads": threads, "device": device, "torch": torch.__version__, "version": hmlib.__version__,
     }
     print(json.dumps(out))
     return 0

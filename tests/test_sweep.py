@@ -1,0 +1,275 @@
+"""The sweep: planning from committed results, estimates, Slurm options, and real jobs through the
+local executor and submitit's LocalExecutor (requeue after a preemption signal, --status)."""
+import csv
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hmlib import sweep as sw
+from hmlib.config import MEASURED_COST, STAGE_STARTUP_S, get_profile
+from hmlib.device import check_device
+from hmlib.experiments import RESULT_COLUMNS, checkpoint_path, result_path
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = get_profile("smoke")
+CPU = get_profile("cpu")
+ENV = dict(os.environ, HMLIB_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1",
+           PYTHONPATH=os.pathsep.join([str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+CHAINS = ["--tasks", "Walker-v0", "--methods", "amorpheus", "--seeds", "0", "1", "--stages", "train", "transfer"]
+
+
+def _cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "hmlib", *args], cwd=ROOT, env=ENV, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def _dirs(tmp: Path) -> list[str]:
+    return ["--results-dir", str(tmp / "results"), "--checkpoint-dir", str(tmp / "ck"),
+            "--log-dir", str(tmp / "logs")]
+
+
+def _rows(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)]
+
+
+def _write_rows(path: Path, prof, phase: str, iteration: int, n_bodies: int) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(RESULT_COLUMNS))
+        w.writeheader()
+        for it in sorted({0, iteration}):
+            for b in range(n_bodies):
+                w.writerow(dict(task="Walker-v0", method="hm-d", seed=0, profile=prof.name, phase=phase, iteration=it,
+                                env_steps=0, body=b, split="train" if phase == "train" else "unseen",
+                                eval_return="0.1", wall_s=1.0, version="x"))
+
+
+# ----------------------------------------------------------------------------- planning (no simulation)
+
+
+def test_plan_counts_committed_rows_and_policy_as_complete(tmp_path):
+    res, ck = tmp_path / "results", tmp_path / "ck"
+    plan = sw.plan_chain("Walker-v0", "hm-d", 0, SMOKE, sw.STAGES, res, ck)
+    assert plan.run == ["train", "transfer"] and plan.skipped == []          # attention: Pusher/HM only
+    _write_rows(result_path(res, "train", "Walker-v0", "hm-d", 0), SMOKE, "train", SMOKE.iterations,
+                SMOKE.n_train_bodies)
+    assert sw.rows_complete(res, "train", "Walker-v0", "hm-d", 0, SMOKE)
+    assert not sw.rows_complete(res, "train", "Walker-v0", "hm-d", 0, CPU)   # another profile's rows
+    # rows alone are not enough: the exported policy is part of a complete run
+    assert sw.plan_chain("Walker-v0", "hm-d", 0, SMOKE, ["train"], res, ck).run == ["train"]
+    pol = sw.policy_path(res, "smoke", "Walker-v0", "hm-d", 0)
+    assert pol == res / "policies" / "smoke" / "Walker-v0" / "hm-d" / "seed0.pt"
+    pol.parent.mkdir(parents=True)
+    pol.write_bytes(b"policy")
+    plan = sw.plan_chain("Walker-v0", "hm-d", 0, SMOKE, ["train"], res, ck)
+    assert plan.run == [] and plan.skipped == ["train"]
+    # transfer still to run and train's checkpoint is absent (fresh clone): train runs again
+    plan = sw.plan_chain("Walker-v0", "hm-d", 0, SMOKE, ["train", "transfer"], res, ck)
+    assert plan.run == ["train", "transfer"] and "needed by transfer" in plan.reason["train"]
+    _write_rows(result_path(res, "transfer", "Walker-v0", "hm-d", 0), SMOKE, "finetune", SMOKE.finetune_iterations,
+                SMOKE.n_unseen_bodies)
+    sw.policy_path(res, "smoke", "Walker-v0", "hm-d", 0, finetune=True).write_bytes(b"policy")
+    plan = sw.plan_chain("Walker-v0", "hm-d", 0, SMOKE, ["train", "transfer"], res, ck)
+    assert plan.run == [] and plan.skipped == ["train", "transfer"] and plan.seconds == 0
+    plan = sw.plan_chain("Walker-v0", "hm-d", 0, SMOKE, ["train", "transfer"], res, ck, rerun=True)
+    assert plan.run == ["train", "transfer"] and plan.forced == ["train", "transfer"]
+
+
+def test_plan_resumes_from_a_checkpoint(tmp_path):
+    res, ck = tmp_path / "results", tmp_path / "ck"
+    d = checkpoint_path(ck, "cpu", "Pusher-v0", "hm-n", 0)
+    d.mkdir(parents=True)
+    (d / "latest.pt").write_bytes(b"")
+    (d / "train.json").write_text(json.dumps({"iteration": 30, "complete": False}))
+    plan = sw.plan_chain("Pusher-v0", "hm-n", 0, CPU, sw.STAGES, res, ck)
+    assert plan.run == ["train", "transfer", "attention"] and plan.resume_at == {"train": 30}
+    fresh = sw.plan_chain("Pusher-v0", "hm-n", 1, CPU, sw.STAGES, res, ck)
+    assert plan.seconds < fresh.seconds
+    (d / "train.json").write_text(json.dumps({"iteration": 70, "complete": True}))
+    assert sw.plan_chain("Pusher-v0", "hm-n", 0, CPU, sw.STAGES, res, ck).skipped == ["train"]
+
+
+def test_estimates_come_from_the_measured_table():
+    spi, ev = MEASURED_COST[("cpu", "hm-d")]
+    secs, measured = sw.stage_seconds(CPU, "hm-d", "train")
+    assert measured and secs == pytest.approx(STAGE_STARTUP_S + 70 * spi + 8 * ev)
+    rest, _ = sw.stage_seconds(CPU, "hm-d", "train", done_iterations=60)
+    assert rest == pytest.approx(STAGE_STARTUP_S + 10 * spi + 1 * ev)
+    ft, _ = sw.stage_seconds(CPU, "hm-d", "transfer")
+    assert ft == pytest.approx(STAGE_STARTUP_S + 35 * spi * 10 / 15 + 5 * ev * 10 / 15)   # evals 0,10,20,30,35
+    scaled, measured = sw.stage_seconds(get_profile("paper"), "metamorph", "train")
+    assert not measured and scaled > sw.stage_seconds(get_profile("paper"), "hm-d", "train")[0]
+    assert sw._makespan([3, 2, 2, 1], 2) == 4 and sw._makespan([3, 2, 2, 1], 1) == 8
+
+
+# ----------------------------------------------------------------------------- options and errors
+
+
+def test_slurm_options_are_validated():
+    ok = sw.SlurmOptions(partition="gpu", time="1-02:03:00", cpus=4, mem="16G", account="lab", qos="high",
+                         extra=("constraint=a100", 'additional_parameters={"reservation": "r1"}'))
+    p = ok.parameters("cuda", 60, 2)
+    assert p["timeout_min"] == 26 * 60 + 3 and p["cpus_per_task"] == 4 and p["gpus_per_node"] == 1
+    assert p["mem_gb"] == 16 and p["slurm_partition"] == "gpu" and p["slurm_constraint"] == "a100"
+    assert p["slurm_additional_parameters"] == {"reservation": "r1"}
+    assert sw.parse_time("90") == 90 and sw.parse_time("1:30:00") == 90 and sw.parse_mem("512M") == 0.5
+    for opts, needle in [(sw.SlurmOptions(time="soon"), "not a Slurm time"),
+                         (sw.SlurmOptions(mem="16"), "with a unit"),
+                         (sw.SlurmOptions(cpus=0), "--cpus must be >= 1"),
+                         (sw.SlurmOptions(gpus=0), "needs --gpus >= 1"),
+                         (sw.SlurmOptions(partition="a b"), "not a Slurm partition"),
+                         (sw.SlurmOptions(extra=("nonsense=1",)), "unknown Slurm parameter"),
+                         (sw.SlurmOptions(extra=("time=10",)), "use --time"),
+                         (sw.SlurmOptions(extra=("constraint",)), "KEY=VALUE")]:
+        with pytest.raises(ValueError, match=needle):
+            opts.parameters("cuda", 60, 2)
+
+
+def test_check_device():
+    assert check_device("cpu") == "cpu"
+    with pytest.raises(ValueError, match="unknown device"):
+        check_device("tpu")
+    import torch
+
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device"):
+            check_device("cuda")
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--executor", "dask"], "invalid choice"),
+    (["--executor", "slurm", "--time", "tomorrow"], "not a Slurm time"),
+    (["--executor", "slurm", "--mem", "lots"], "with a unit"),
+    (["--executor", "slurm", "--slurm", "colour=blue"], "unknown Slurm parameter"),
+    (["--executor", "submitit-local", "--cpus", "0"], "--cpus must be >= 1"),
+    (["--executor", "slurm"], "sbatch/srun not found"),
+    (["--detach"], "needs a submitit executor"),
+] + ([] if __import__("torch").cuda.is_available() else [(["--device", "cuda"], "no CUDA device")]))
+def test_bad_sweep_options_fail_before_anything_is_submitted(tmp_path, args, needle):
+    if needle == "sbatch/srun not found" and shutil.which("sbatch"):
+        pytest.skip("a Slurm submit host")
+    out = _cli("sweep", "--profile", "smoke", *CHAINS, *_dirs(tmp_path), *args, timeout=120)
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert needle in out.stderr
+    assert not any((tmp_path / d).exists() for d in ("results", "ck", "logs"))
+
+
+def test_train_refuses_cuda_without_a_gpu(tmp_path):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is present")
+    out = subprocess.run([sys.executable, "-m", "hmlib", "train", "--task", "Walker-v0", "--method", "hm-d",
+                          "--profile", "smoke", "--device", "cuda", "--results-dir", str(tmp_path / "r"),
+                          "--checkpoint-dir", str(tmp_path / "c")], cwd=ROOT, env=ENV, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 2 and "no CUDA device" in out.stderr
+    assert not (tmp_path / "r").exists() and not (tmp_path / "c").exists()
+
+
+# ----------------------------------------------------------------------------- real jobs
+
+
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory):
+    """The 2-chain smoke sweep (Walker-v0 x amorpheus x seeds 0, 1; train + transfer) with the local executor."""
+    tmp = tmp_path_factory.mktemp("local")
+    out = _cli("sweep", "--profile", "smoke", *CHAINS, *_dirs(tmp), "--threads", "1", "--no-progress", timeout=900)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "2 to run" in out.stdout and "est. h" in out.stdout
+    return tmp
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        return [int(x) for x in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+@pytest.fixture(scope="module")
+def submitit_sweep(tmp_path_factory):
+    """The same 2 chains as submitit LocalExecutor jobs; the seed-1 job gets submitit's preemption
+    signal (SIGUSR2) while its training runs, is requeued by submitit and resumes."""
+    tmp = tmp_path_factory.mktemp("submitit")
+    proc = subprocess.Popen([sys.executable, "-m", "hmlib", "sweep", "--profile", "smoke", *CHAINS, *_dirs(tmp),
+                             "--executor", "submitit-local", "--cpus", "1", "--no-progress"], cwd=ROOT, env=ENV,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    records = tmp / "logs" / "smoke" / "jobs.jsonl"
+    csv1 = result_path(tmp / "results", "train", "Walker-v0", "amorpheus", 1)
+    status1 = checkpoint_path(tmp / "ck", "smoke", "Walker-v0", "amorpheus", 1) / "train.json"
+    deadline, signalled, rows_at_signal = time.time() + 600, None, None
+    while time.time() < deadline and proc.poll() is None and signalled is None:
+        if records.exists() and status1.exists():          # its iteration-0 checkpoint is written
+            rec = sw.read_records(tmp / "logs", "smoke")[("Walker-v0", "amorpheus", 1)]
+            tasks = _children(int(rec["job_id"]))      # the controller's child: the job's python process
+            if tasks:
+                rows_at_signal = _rows(csv1)
+                os.kill(tasks[0], signal.SIGUSR2)
+                signalled = rec
+                break
+        time.sleep(0.05)
+    out, _ = proc.communicate(timeout=900)
+    assert signalled is not None, "the job ended before it could be interrupted\n" + out
+    assert proc.returncode == 0, out
+    return tmp, signalled, rows_at_signal, out
+
+
+def test_submitit_jobs_match_the_local_executor(local_sweep, submitit_sweep):
+    tmp, _, _, out = submitit_sweep
+    assert "submitted 2 job(s)" in out
+    for seed in (0, 1):
+        for kind in ("train", "transfer"):
+            ref = _rows(result_path(local_sweep / "results", kind, "Walker-v0", "amorpheus", seed))
+            got = _rows(result_path(tmp / "results", kind, "Walker-v0", "amorpheus", seed))
+            n = SMOKE.n_train_bodies if kind == "train" else SMOKE.n_unseen_bodies
+            assert len(ref) == (3 if kind == "train" else 2) * n
+            assert got == ref, (kind, seed)
+
+
+def test_interrupted_job_is_requeued_and_ends_with_the_uninterrupted_rows(local_sweep, submitit_sweep):
+    tmp, rec, rows_at_signal, _ = submitit_sweep
+    assert max(int(r["iteration"]) for r in rows_at_signal) < SMOKE.iterations       # interrupted mid-run
+    log = sw._job_paths(rec)
+    text = log.stdout.read_text()
+    assert "interrupted during train" in text and "attempt 2" in text, text[-3000:]
+    assert "Requeued job" in text
+    second = text.split("attempt 2", 1)[1]
+    assert "[train Walker-v0 amorpheus seed1 smoke] iteration 0:" not in second   # resumed from its checkpoint
+    assert f"iteration {SMOKE.iterations}:" in second
+    ref = _rows(result_path(local_sweep / "results", "train", "Walker-v0", "amorpheus", 1))
+    assert _rows(result_path(tmp / "results", "train", "Walker-v0", "amorpheus", 1)) == ref
+
+
+def test_status_reports_done_failed_and_not_started(submitit_sweep):
+    tmp, _, _, _ = submitit_sweep
+    # a chain that fails for real: hm-d seed 0 finds amorpheus' checkpoint where its own would be
+    src = checkpoint_path(tmp / "ck", "smoke", "Walker-v0", "amorpheus", 0)
+    dst = checkpoint_path(tmp / "ck", "smoke", "Walker-v0", "hm-d", 0)
+    shutil.copytree(src, dst)
+    (dst / "train.json").unlink()
+    (dst / "finetune.json").unlink()
+    out = _cli("sweep", "--profile", "smoke", "--tasks", "Walker-v0", "--methods", "hm-d", "--seeds", "0",
+               "--stages", "train", "transfer", *_dirs(tmp), "--executor", "submitit-local", "--cpus", "1",
+               "--no-progress", timeout=600)
+    assert out.returncode == 1, out.stdout + out.stderr
+    st = _cli("sweep", "--status", "--profile", "smoke", "--tasks", "Walker-v0", "--methods", "amorpheus", "hm-d",
+              "hm-n", "--seeds", "0", "--stages", "train", "transfer", *_dirs(tmp), timeout=120)
+    assert st.returncode == 0, st.stderr
+    lines = {ln.split()[1]: ln for ln in st.stdout.splitlines() if ln.startswith("  Walker-v0")}
+    assert " done " in lines["amorpheus"]
+    assert " failed " in lines["hm-d"] and " not started " in lines["hm-n"], st.stdout
+    rows = {r.method: r for r in sw.status("smoke", ["Walker-v0"], ["amorpheus", "hm-d", "hm-n"], [0],
+                                           ["train", "transfer"], tmp / "results", tmp / "ck", tmp / "logs")}
+    assert [rows[m].state for m in ("amorpheus", "hm-d", "hm-n")] == ["done", "failed", "not started"]
+    log = Path(rows["hm-d"].log)
+    assert log.exists() and "does not belong to this run" in log.read_text()
+    assert str(log) in st.stdout
