@@ -12,6 +12,7 @@ import argparse
 import json
 import os
 import random
+import sys
 import time
 from typing import Any
 
@@ -143,7 +144,11 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"global_dim": args.global_dim, "threads": threads,
                           "params": {r["method"]: r["params"] for r in rows}}))
         return 0
-    row = bench(args.method, args.batch, args.infer_batch, args.global_dim, args.bodies, args.seconds,
-                args.warmup, args.seed, getattr(args, "device", "cpu"))
+    try:
+        row = bench(args.method, args.batch, args.infer_batch, args.global_dim, args.bodies, args.seconds,
+                    args.warmup, args.seed, getattr(args, "device", "cpu"))
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     print(json.dumps(row))
     return 0

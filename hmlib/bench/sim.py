@@ -15,6 +15,7 @@ import argparse
 import json
 import random
 import statistics
+import sys
 import time
 from typing import Any
 
@@ -117,7 +118,11 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("batch, steps and repeats must be >= 1 and warmup >= 0")
     from hmlib.sim import backend
 
-    backend.init(args.device, args.threads)
+    try:
+        backend.init(args.device, args.threads)
+    except ValueError as exc:  # e.g. --device cuda without a CUDA device
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     threads = backend.current()[1]
     n_bodies = args.bodies or args.batch
     if args.scope == "vecenv" and args.batch % n_bodies:
