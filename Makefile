@@ -11,7 +11,7 @@ EXECUTOR ?= local
 DEVICE   ?= cpu
 RERUN    ?=
 SLURM_ARGS ?=
-SWEEP    := $(PY) -m hmlib sweep --profile $(PROFILE) --workers $(WORKERS) --executor $(EXECUTOR) --device $(DEVICE) $(if $(RERUN),--rerun) $(SLURM_ARGS)
+SWEEP    := $(PY) -m hmlib sweep --profile $(PROFILE) --workers $(WORKERS) --executor $(EXECUTOR) --device $(DEVICE) $(if $(filter-out 0 no false,$(RERUN)),--rerun) $(SLURM_ARGS)
 export OMP_NUM_THREADS ?= $(THREADS)
 export HMLIB_THREADS ?= $(THREADS)
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from hmlib import cluster
 from hmlib import sweep as sw
 from hmlib.config import MEASURED_COST, STAGE_STARTUP_S, get_profile
 from hmlib.device import check_device
@@ -114,21 +115,21 @@ def test_estimates_come_from_the_measured_table():
 
 
 def test_slurm_options_are_validated():
-    ok = sw.SlurmOptions(partition="gpu", time="1-02:03:00", cpus=4, mem="16G", account="lab", qos="high",
+    ok = cluster.SlurmOptions(partition="gpu", time="1-02:03:00", cpus=4, mem="16G", account="lab", qos="high",
                          extra=("constraint=a100", 'additional_parameters={"reservation": "r1"}'))
     p = ok.parameters("cuda", 60, 2)
     assert p["timeout_min"] == 26 * 60 + 3 and p["cpus_per_task"] == 4 and p["gpus_per_node"] == 1
     assert p["mem_gb"] == 16 and p["slurm_partition"] == "gpu" and p["slurm_constraint"] == "a100"
     assert p["slurm_additional_parameters"] == {"reservation": "r1"}
-    assert sw.parse_time("90") == 90 and sw.parse_time("1:30:00") == 90 and sw.parse_mem("512M") == 0.5
-    for opts, needle in [(sw.SlurmOptions(time="soon"), "not a Slurm time"),
-                         (sw.SlurmOptions(mem="16"), "with a unit"),
-                         (sw.SlurmOptions(cpus=0), "--cpus must be >= 1"),
-                         (sw.SlurmOptions(gpus=0), "needs --gpus >= 1"),
-                         (sw.SlurmOptions(partition="a b"), "not a Slurm partition"),
-                         (sw.SlurmOptions(extra=("nonsense=1",)), "unknown Slurm parameter"),
-                         (sw.SlurmOptions(extra=("time=10",)), "use --time"),
-                         (sw.SlurmOptions(extra=("constraint",)), "KEY=VALUE")]:
+    assert cluster.parse_time("90") == 90 and cluster.parse_time("1:30:00") == 90 and cluster.parse_mem("512M") == 0.5
+    for opts, needle in [(cluster.SlurmOptions(time="soon"), "not a Slurm time"),
+                         (cluster.SlurmOptions(mem="16"), "with a unit"),
+                         (cluster.SlurmOptions(cpus=0), "--cpus must be >= 1"),
+                         (cluster.SlurmOptions(gpus=0), "needs --gpus >= 1"),
+                         (cluster.SlurmOptions(partition="a b"), "not a Slurm partition"),
+                         (cluster.SlurmOptions(extra=("nonsense=1",)), "unknown Slurm parameter"),
+                         (cluster.SlurmOptions(extra=("time=10",)), "use --time"),
+                         (cluster.SlurmOptions(extra=("constraint",)), "KEY=VALUE")]:
         with pytest.raises(ValueError, match=needle):
             opts.parameters("cuda", 60, 2)
 
@@ -209,7 +210,7 @@ def submitit_sweep(tmp_path_factory):
     deadline, signalled, rows_at_signal = time.time() + 600, None, None
     while time.time() < deadline and proc.poll() is None and signalled is None:
         if records.exists() and status1.exists():          # its iteration-0 checkpoint is written
-            rec = sw.read_records(tmp / "logs", "smoke")[("Walker-v0", "amorpheus", 1)]
+            rec = cluster.read_records(tmp / "logs", "smoke")[("Walker-v0", "amorpheus", 1)]
             tasks = _children(int(rec["job_id"]))      # the controller's child: the job's python process
             if tasks:
                 rows_at_signal = _rows(csv1)
@@ -238,7 +239,7 @@ def test_submitit_jobs_match_the_local_executor(local_sweep, submitit_sweep):
 def test_interrupted_job_is_requeued_and_ends_with_the_uninterrupted_rows(local_sweep, submitit_sweep):
     tmp, rec, rows_at_signal, _ = submitit_sweep
     assert max(int(r["iteration"]) for r in rows_at_signal) < SMOKE.iterations       # interrupted mid-run
-    log = sw._job_paths(rec)
+    log = cluster._job_paths(rec)
     text = log.stdout.read_text()
     assert "interrupted during train" in text and "attempt 2" in text, text[-3000:]
     assert "Requeued job" in text
@@ -267,7 +268,7 @@ def test_status_reports_done_failed_and_not_started(submitit_sweep):
     lines = {ln.split()[1]: ln for ln in st.stdout.splitlines() if ln.startswith("  Walker-v0")}
     assert " done " in lines["amorpheus"]
     assert " failed " in lines["hm-d"] and " not started " in lines["hm-n"], st.stdout
-    rows = {r.method: r for r in sw.status("smoke", ["Walker-v0"], ["amorpheus", "hm-d", "hm-n"], [0],
+    rows = {r.method: r for r in cluster.status("smoke", ["Walker-v0"], ["amorpheus", "hm-d", "hm-n"], [0],
                                            ["train", "transfer"], tmp / "results", tmp / "ck", tmp / "logs")}
     assert [rows[m].state for m in ("amorpheus", "hm-d", "hm-n")] == ["done", "failed", "not started"]
     log = Path(rows["hm-d"].log)
