@@ -257,6 +257,16 @@ def _job_threads(default: int) -> int:
     return int(raw) if raw.isdigit() and int(raw) > 0 else int(default)
 
 
+def _job_log() -> str:
+    """This submitit job's log file (where its stages write), or a description outside a job."""
+    try:
+        import submitit
+
+        return str(submitit.JobEnvironment().paths.stdout)
+    except Exception:  # noqa: BLE001 - not inside a submitit job
+        return "this job's log"
+
+
 def _ignore_job_signals() -> None:  # pragma: no cover - runs in the child between fork and exec
     """Stage processes ignore submitit's preemption signals: the job (their parent) handles them."""
     for name in ("SIGUSR1", "SIGUSR2"):
@@ -338,7 +348,7 @@ class ChainJob(_Checkpointable):
             self._proc = subprocess.Popen(full, env=env, cwd=self.cwd, preexec_fn=preexec)
             rc = self._proc.wait()
             self._proc = None
-            return "this job's log", rc
+            return _job_log(), rc
         log_path = Path(self.log_dir) / f"{stage}.log"
         log_path.parent.mkdir(parents=True, exist_ok=True)
         with open(log_path, "a") as log:

@@ -111,6 +111,23 @@ def test_estimates_come_from_the_measured_table():
     assert sw._makespan([3, 2, 2, 1], 2) == 4 and sw._makespan([3, 2, 2, 1], 1) == 8
 
 
+def test_chain_job_commands_overwrite_only_before_a_forced_stage_starts(tmp_path):
+    job = sw.ChainJob("Pusher-v0", "hm-d", 2, "smoke", ["train", "transfer", "attention"], tmp_path / "r",
+                      tmp_path / "c", threads=3, forced=["train"])
+    train = job.command("train", 3)
+    assert train[:7] == ["train", "--task", "Pusher-v0", "--method", "hm-d", "--seed", "2"]
+    assert train[-1] == "--overwrite" and "--device" not in train and train[train.index("--threads") + 1] == "3"
+    assert job.command("transfer", 3)[-1] == "--resume" and job.command("attention", 3)[-1] == "--no-progress"
+    job.started.add("train")                       # a requeued chain resumes what it had started
+    assert job.command("train", 3)[-1] == "--resume"
+    import pickle
+
+    back = pickle.loads(pickle.dumps(job))         # what submitit resubmits on requeue
+    assert back.started == {"train"} and back.forced == {"train"} and back._proc is None
+    cuda = sw.ChainJob("Walker-v0", "hm-n", 0, "paper", ["train"], "r", "c", threads=8, device="cuda")
+    assert cuda.command("train", 8)[-3:-1] == ["--device", "cuda"]
+
+
 # ----------------------------------------------------------------------------- options and errors
 
 
