@@ -164,6 +164,8 @@ def plan_chain(task: str, method: str, seed: int, prof: Profile, stages: Sequenc
             if st and not st.get("complete"):
                 plan.resume_at[s] = int(st.get("iteration", 0))
                 plan.reason[s] = f"resume at iteration {plan.resume_at[s]}"
+            elif s != "attention" and rows_complete(results_dir, s, task, method, seed, prof):
+                plan.reason[s] = "no policy file"
             else:
                 plan.reason[s] = "not complete" if s == "attention" else "start (no checkpoint)"
         needs_trained = [s for s in plan.run if s in ("transfer", "attention")]
