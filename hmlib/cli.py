@@ -15,7 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("hmlib.experiments", "train one (task, method, seed) run"),
     "transfer": ("hmlib.experiments", "zero-shot + fine-tuning of a trained run on the unseen bodies"),
     "attention": ("hmlib.experiments", "attention matrices and stable rank over a Pusher rollout"),
-    "sweep": ("hmlib.experiments", "the grid of runs, resumable, several workers"),
+    "sweep": ("hmlib.sweep", "the grid of runs: plan, then run here (process pool) or on Slurm (submitit)"),
     "export": ("hmlib.experiments", "write a run's policy file (results/policies/...) from its checkpoint"),
     "evaluate": ("hmlib.policies", "evaluate an exported policy on its own or any bodies (table, CSV, GIFs)"),
     "gallery": ("hmlib.gallery", "GIFs of every exported policy (figures/gallery/)"),

@@ -20,6 +20,7 @@ from typing import Any, Sequence
 import numpy as np
 
 import hmlib
+from hmlib.device import add_device_argument, check_device
 from hmlib.results import policy_path, resolve_robots
 
 GALLERY_DIR = "gallery"
@@ -68,10 +69,11 @@ def find_policies(results_dir: str | Path, profile: str, tasks: Sequence[str] | 
 
 def gallery_gif(policy: Any, path: str | Path, n_train: int = 2, n_unseen: int = 2, every: int = 5,
                 fps: float = 20.0, max_steps: int | None = None, colors: int = 32, mp4: bool = True,
-                max_bytes: int = MAX_GIF_BYTES, threads: int | None = None) -> list[Path]:
+                max_bytes: int = MAX_GIF_BYTES, threads: int | None = None, device: str = "cpu") -> list[Path]:
     """One GIF of ``policy`` (a :class:`hmlib.policies.Policy`) on its first ``n_train`` training and
     ``n_unseen`` unseen bodies side by side, titles with each body's return; returns the written
-    paths (GIF, then MP4 when imageio-ffmpeg is installed and ``mp4``)."""
+    paths (GIF, then MP4 when imageio-ffmpeg is installed and ``mp4``). ``device``: where the
+    rollout simulates and runs the model ("cpu" | "cuda", :mod:`hmlib.device`)."""
     from hmlib.policies import rollout
     from hmlib.sim.render import has_ffmpeg, hstack_frames, rollout_frames, save_gif, save_mp4
 
@@ -80,7 +82,7 @@ def gallery_gif(policy: Any, path: str | Path, n_train: int = 2, n_unseen: int =
     if not chosen:
         raise ValueError("no bodies to show")
     r = rollout(policy, policy.task, [b for _, _, b in chosen], episodes=1, max_steps=max_steps, record=True,
-                threads=threads)
+                threads=threads, device=device)
     path = Path(path)
     every = max(1, int(every))
     while True:
@@ -107,7 +109,7 @@ def make_gallery(results_dir: str | Path = "results", figures_dir: str | Path = 
                  tasks: Sequence[str] | None = None, methods: Sequence[str] | None = None,
                  seeds: Sequence[int] | None = None, finetune: bool | None = None, force: bool = False,
                  max_steps: int | None = None, threads: int | None = None, quiet: bool = False,
-                 robots: str | None = "default") -> list[Path]:
+                 robots: str | None = "default", device: str = "cpu") -> list[Path]:
     """GIFs of the exported policies found (see :func:`find_policies`, ``robots`` as there) in
     ``<figures_dir>/gallery/``; a GIF newer than its policy file is kept unless ``force``. Returns
     the GIF paths, in order."""
@@ -120,7 +122,7 @@ def make_gallery(results_dir: str | Path = "results", figures_dir: str | Path = 
             out.append(gif)
             continue
         policy = load(src, method=method, task=task)
-        gallery_gif(policy, gif, max_steps=max_steps, threads=threads)
+        gallery_gif(policy, gif, max_steps=max_steps, threads=threads, device=device)
         if not quiet:
             print(f"gallery: {gif} ({gif.stat().st_size / 1e6:.2f} MB) from {src}")
         out.append(gif)
@@ -184,6 +186,7 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--force", action="store_true", help="remake GIFs that are newer than their policy")
     parser.add_argument("--max-steps", type=int, default=None, help="cap on episode length (default: the task's)")
     parser.add_argument("--threads", type=int, default=None, help="simulator threads")
+    add_device_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -193,9 +196,10 @@ def run(args: argparse.Namespace) -> int:
         from hmlib.config import get_profile
 
         profile = get_profile(args.profile).name  # the runs' spelling of any overrides (ValueError if bad)
+        device = check_device(getattr(args, "device", "cpu"))
         gifs = make_gallery(args.results_dir, args.figures_dir, profile, args.tasks, args.methods, args.seeds,
                             finetune=ft, force=args.force, max_steps=args.max_steps, threads=args.threads,
-                            robots=args.robots)
+                            robots=args.robots, device=device)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -41,6 +41,7 @@ from typing import Any, Sequence
 import numpy as np
 
 import hmlib
+from hmlib.device import add_device_argument, check_device, sim_arch
 
 FORMAT = 1
 KIND = "hmlib-policy"
@@ -140,13 +141,15 @@ class Policy:
         return [next((j for j, o in enumerate(own) if np.array_equal(o, np.asarray(b))), None) for b in bodies]
 
     def normalizer(self, bodies: Sequence[np.ndarray], task: str | None = None, threads: int | None = None,
-                   arch: str = "cpu") -> Any:
+                   device: str = "cpu") -> Any:
         """The observation normaliser for evaluating ``bodies``: the frozen one; with per-body
         statistics (node_stats="body") a copy holding one set per body in ``bodies`` (its
         ``body_index`` is the position in ``bodies``): the run's own for its own bodies, the others
         gathered from a rollout of the frozen policy (:func:`hmlib.ppo.gather_obs_stats`, the
         run's ``n_steps`` steps of ``finetune_n_envs`` (or ``n_envs``) copies per body, reset with
-        :data:`EVAL_SEED`, as ``transfer`` does for the unseen bodies)."""
+        :data:`EVAL_SEED`, as ``transfer`` does for the unseen bodies). ``device`` ("cpu" | "cuda",
+        :mod:`hmlib.device`): the simulator's arch and torch's device of that rollout (the model
+        must be there: :func:`rollout` moves it)."""
         norm = self.obs_norm
         if norm.node_stats != "body":
             return norm
@@ -166,9 +169,9 @@ class Policy:
             copies = int(cfg.get("finetune_n_envs") or ppo.get("n_envs") or 1)
             fresh = [np.asarray(bodies[i]) for i in new]
             tmp = norm.for_new_bodies(len(fresh))
-            env = VecEnv(task or self.task, fresh, copies=copies, seed=EVAL_SEED, arch=arch, threads=threads)
+            env = VecEnv(task or self.task, fresh, copies=copies, seed=EVAL_SEED, arch=sim_arch(device), threads=threads)
             try:
-                gather_obs_stats(env, self.model, tmp, fresh, int(ppo.get("n_steps", 128)), EVAL_SEED)
+                gather_obs_stats(env, self.model, tmp, fresh, int(ppo.get("n_steps", 128)), EVAL_SEED, device)
             finally:
                 env.close()
             for k, i in enumerate(new):
@@ -341,7 +344,7 @@ def body_strings(body: np.ndarray) -> str:
 
 
 def make_evaluator(task: str, bodies: Sequence[np.ndarray], episodes: int = 1, max_steps: int | None = None,
-                   threads: int | None = None, arch: str = "cpu") -> Any:
+                   threads: int | None = None, device: str = "cpu") -> Any:
     """The project's evaluation (:class:`hmlib.ppo.Evaluator`) of ``bodies``: one VecEnv with
     ``episodes`` copies per body reset with :data:`EVAL_SEED`; on Catcher-v0 episode index j of every
     body gets the package offsets drawn like Evogym from ``Random(EVAL_SEED + j)``."""
@@ -350,7 +353,7 @@ def make_evaluator(task: str, bodies: Sequence[np.ndarray], episodes: int = 1, m
     from hmlib.sim.env import draw_catcher_offsets
 
     k = int(episodes)
-    env = VecEnv(task, list(bodies), copies=k, seed=EVAL_SEED, arch=arch, threads=threads)
+    env = VecEnv(task, list(bodies), copies=k, seed=EVAL_SEED, arch=sim_arch(device), threads=threads)
     options = None
     if task == "Catcher-v0":
         offsets = np.array([draw_catcher_offsets(random.Random(EVAL_SEED + j)) for j in range(k)], dtype=np.int64)
@@ -395,14 +398,28 @@ def _check_eval_args(policy: Policy, task: str | None, bodies: Any, episodes: in
 
 def rollout(policy: Policy, task: str | None, bodies: Sequence[np.ndarray] | str, episodes: int = 1,
             stochastic: bool = False, seed: int = 0, max_steps: int | None = None, record: bool = False,
-            threads: int | None = None) -> Rollouts:
+            threads: int | None = None, device: str = "cpu") -> Rollouts:
     """Run the project's Evaluator with ``policy`` (see :func:`evaluate`); with ``record`` also keep
-    every body's first-episode positions. ``bodies`` may be "train" / "unseen" (the policy's)."""
+    every body's first-episode positions. ``bodies`` may be "train" / "unseen" (the policy's).
+    ``device`` ("cpu" | "cuda"): simulator and model there (the policy's model is moved back to
+    the CPU afterwards)."""
+    task, bodies = _check_eval_args(policy, task, bodies, episodes)
+    device = check_device(device)
+    if device != "cpu":
+        policy.model.to(device)
+    try:
+        return _rollout(policy, task, bodies, episodes, stochastic, seed, max_steps, record, threads, device)
+    finally:
+        if device != "cpu":
+            policy.model.to("cpu")
+
+
+def _rollout(policy: Policy, task: str, bodies: list[np.ndarray], episodes: int, stochastic: bool, seed: int,
+             max_steps: int | None, record: bool, threads: int | None, device: str) -> Rollouts:
     import torch
 
-    task, bodies = _check_eval_args(policy, task, bodies, episodes)
-    obs_norm = policy.normalizer(bodies, task, threads=threads)
-    ev = make_evaluator(task, bodies, episodes, max_steps=max_steps, threads=threads)
+    obs_norm = policy.normalizer(bodies, task, threads=threads, device=device)
+    ev = make_evaluator(task, bodies, episodes, max_steps=max_steps, threads=threads, device=device)
     env = ev.env
     firsts = [b * int(episodes) for b in range(len(bodies))]  # env of each body's episode 0
     has_pkg = task in ("Pusher-v0", "Carrier-v0", "Catcher-v0")
@@ -416,9 +433,9 @@ def rollout(policy: Policy, task: str | None, bodies: Sequence[np.ndarray] | str
                 if has_pkg:
                     pkg[b].append(env.object_positions("package", e))
 
-    gen = torch.Generator().manual_seed(int(seed)) if stochastic else None
+    gen = torch.Generator(device=device).manual_seed(int(seed)) if stochastic else None
     try:
-        returns = ev.evaluate(policy.model, obs_norm, stochastic=bool(stochastic), generator=gen,
+        returns = ev.evaluate(policy.model, obs_norm, device, stochastic=bool(stochastic), generator=gen,
                               observer=observe if record else None)
         lengths = ev.episode_lengths.copy()
     finally:
@@ -429,7 +446,8 @@ def rollout(policy: Policy, task: str | None, bodies: Sequence[np.ndarray] | str
 
 def evaluate(policy: Policy, task: str | None = None, bodies: Sequence[np.ndarray] | str = "train",
              episodes: int = 1, stochastic: bool = False, seed: int = 0, gif_dir: str | Path | None = None,
-             max_steps: int | None = None, threads: int | None = None, gif_every: int = 5) -> Any:
+             max_steps: int | None = None, threads: int | None = None, gif_every: int = 5,
+             device: str = "cpu") -> Any:
     """Evaluate ``policy`` on ``bodies`` (list of 5x5 grids, or "train" / "unseen": the run's own);
     returns a pandas DataFrame, one row per body.
 
@@ -441,11 +459,12 @@ def evaluate(policy: Policy, task: str | None = None, bodies: Sequence[np.ndarra
     policy's (another task is refused). ``gif_dir``: one GIF per body of its first episode.
     Columns: body, grid (the body's rows), return (mean over episodes), return_std, episode_length
     (mean), episodes, stochastic, task, method, seed, profile, robots, phase, iteration. Bad bodies raise
-    ValueError naming their index before any simulation."""
+    ValueError naming their index before any simulation. ``device`` ("cpu" | "cuda",
+    :mod:`hmlib.device`): the simulator's arch and torch's device."""
     import pandas as pd
 
     r = rollout(policy, task, bodies, episodes, stochastic, seed, max_steps, record=gif_dir is not None,
-                threads=threads)
+                threads=threads, device=device)
     task = policy.task if task is None else task
     grids = policy.bodies(bodies) if isinstance(bodies, str) else [np.asarray(b) for b in bodies]
     df = pd.DataFrame(dict(
@@ -491,6 +510,7 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--gif", default=None, metavar="DIR", help="write one GIF per body (first episode) here")
     parser.add_argument("--csv", default=None, metavar="FILE", help="write the per-body table as CSV")
     parser.add_argument("--threads", type=int, default=None, help="simulator threads (default HMLIB_THREADS or 2)")
+    add_device_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -498,6 +518,7 @@ def run(args: argparse.Namespace) -> int:
     from hmlib.results import policy_path
 
     try:
+        device = check_device(getattr(args, "device", "cpu"))
         if args.policy:
             path = Path(args.policy)
         else:
@@ -523,7 +544,8 @@ def run(args: argparse.Namespace) -> int:
 
             set_threads(args.threads)
         df = evaluate(policy, args.task, bodies, episodes=args.episodes, stochastic=args.stochastic,
-                      seed=args.action_seed, gif_dir=args.gif, max_steps=args.max_steps, threads=args.threads)
+                      seed=args.action_seed, gif_dir=args.gif, max_steps=args.max_steps, threads=args.threads,
+                      device=device)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
