@@ -20,6 +20,7 @@ from hmlib.experiments import RESULT_COLUMNS, checkpoint_path, result_path
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = get_profile("smoke")
+QUICK = get_profile("quick")
 CPU = get_profile("cpu")
 ENV = dict(os.environ, HMLIB_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1",
            PYTHONPATH=os.pathsep.join([str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
@@ -41,14 +42,15 @@ def _rows(path: Path) -> list[dict]:
         return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)]
 
 
-def _write_rows(path: Path, prof, phase: str, iteration: int, n_bodies: int) -> None:
+def _write_rows(path: Path, prof, phase: str, iteration: int, n_bodies: int, robots: str = "paper") -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(RESULT_COLUMNS))
         w.writeheader()
         for it in sorted({0, iteration}):
             for b in range(n_bodies):
-                w.writerow(dict(task="Walker-v0", method="hm-d", seed=0, profile=prof.name, phase=phase, iteration=it,
+                w.writerow(dict(task="Walker-v0", method="hm-d", seed=0, profile=prof.name, robots=robots, phase=phase,
+                                iteration=it,
                                 env_steps=0, body=b, split="train" if phase == "train" else "unseen",
                                 eval_return="0.1", wall_s=1.0, version="x"))
 
@@ -64,14 +66,16 @@ def test_plan_counts_committed_rows_and_policy_as_complete(tmp_path):
                 SMOKE.n_train_bodies)
     assert sw.rows_complete(res, "train", "Walker-v0", "hm-d", 0, SMOKE)
     assert not sw.rows_complete(res, "train", "Walker-v0", "hm-d", 0, CPU)   # another profile's rows
+    assert not sw.rows_complete(res, "train", "Walker-v0", "hm-d", 0, SMOKE, "hmlib")   # another robot set's
     # rows alone are not enough: the exported policy is part of a complete run
     assert sw.plan_chain("Walker-v0", "hm-d", 0, SMOKE, ["train"], res, ck).run == ["train"]
     pol = sw.policy_path(res, "smoke", "Walker-v0", "hm-d", 0)
-    assert pol == res / "policies" / "smoke" / "Walker-v0" / "hm-d" / "seed0.pt"
+    assert pol == res / "policies" / "smoke" / "paper" / "Walker-v0" / "hm-d" / "seed0.pt"   # the task's default set
     pol.parent.mkdir(parents=True)
     pol.write_bytes(b"policy")
     plan = sw.plan_chain("Walker-v0", "hm-d", 0, SMOKE, ["train"], res, ck)
-    assert plan.run == [] and plan.skipped == ["train"]
+    assert plan.run == [] and plan.skipped == ["train"] and plan.robots == "paper"
+    assert sw.plan_chain("Walker-v0", "hm-d", 0, SMOKE, ["train"], res, ck, robots="hmlib").run == ["train"]
     # transfer still to run and train's checkpoint is absent (fresh clone): train runs again
     plan = sw.plan_chain("Walker-v0", "hm-d", 0, SMOKE, ["train", "transfer"], res, ck)
     assert plan.run == ["train", "transfer"] and "needed by transfer" in plan.reason["train"]
@@ -99,15 +103,17 @@ def test_plan_resumes_from_a_checkpoint(tmp_path):
 
 
 def test_estimates_come_from_the_measured_table():
-    spi, ev = MEASURED_COST[("cpu", "hm-d")]
-    secs, measured = sw.stage_seconds(CPU, "hm-d", "train")
+    spi, ev = MEASURED_COST[("quick", "hm-d")]
+    secs, measured = sw.stage_seconds(QUICK, "hm-d", "train")
     assert measured and secs == pytest.approx(STAGE_STARTUP_S + 70 * spi + 8 * ev)
-    rest, _ = sw.stage_seconds(CPU, "hm-d", "train", done_iterations=60)
+    rest, _ = sw.stage_seconds(QUICK, "hm-d", "train", done_iterations=60)
     assert rest == pytest.approx(STAGE_STARTUP_S + 10 * spi + 1 * ev)
-    ft, _ = sw.stage_seconds(CPU, "hm-d", "transfer")
+    ft, _ = sw.stage_seconds(QUICK, "hm-d", "transfer")
     assert ft == pytest.approx(STAGE_STARTUP_S + 35 * spi * 10 / 15 + 5 * ev * 10 / 15)   # evals 0,10,20,30,35
     scaled, measured = sw.stage_seconds(get_profile("paper"), "metamorph", "train")
     assert not measured and scaled > sw.stage_seconds(get_profile("paper"), "hm-d", "train")[0]
+    # a profile with PPO overrides is estimated from its base profile's rows
+    assert sw.stage_seconds(get_profile("cpu+node_stats=body"), "hm-d", "train") == sw.stage_seconds(CPU, "hm-d", "train")
     assert sw._makespan([3, 2, 2, 1], 2) == 4 and sw._makespan([3, 2, 2, 1], 1) == 8
 
 
@@ -117,6 +123,7 @@ def test_chain_job_commands_overwrite_only_before_a_forced_stage_starts(tmp_path
     train = job.command("train", 3)
     assert train[:7] == ["train", "--task", "Pusher-v0", "--method", "hm-d", "--seed", "2"]
     assert train[-1] == "--overwrite" and "--device" not in train and train[train.index("--threads") + 1] == "3"
+    assert train[train.index("--robots") + 1] == "paper"              # Pusher-v0's default set, resolved
     assert job.command("transfer", 3)[-1] == "--resume" and job.command("attention", 3)[-1] == "--no-progress"
     job.started.add("train")                       # a requeued chain resumes what it had started
     assert job.command("train", 3)[-1] == "--resume"
@@ -124,6 +131,9 @@ def test_chain_job_commands_overwrite_only_before_a_forced_stage_starts(tmp_path
 
     back = pickle.loads(pickle.dumps(job))         # what submitit resubmits on requeue
     assert back.started == {"train"} and back.forced == {"train"} and back._proc is None
+    gen = sw.ChainJob("Catcher-v0", "hm-n", 0, "cpu+node_stats=body", ["train"], "r", "c", threads=1, robots="hmlib")
+    cmd = gen.command("train", 1)
+    assert cmd[cmd.index("--robots") + 1] == "hmlib" and cmd[cmd.index("--profile") + 1] == "cpu+node_stats=body"
     cuda = sw.ChainJob("Walker-v0", "hm-n", 0, "paper", ["train"], "r", "c", threads=8, device="cuda")
     assert cuda.command("train", 8)[-3:-1] == ["--device", "cuda"]
 
@@ -227,7 +237,7 @@ def submitit_sweep(tmp_path_factory):
     deadline, signalled, rows_at_signal = time.time() + 600, None, None
     while time.time() < deadline and proc.poll() is None and signalled is None:
         if records.exists() and status1.exists():          # its iteration-0 checkpoint is written
-            rec = cluster.read_records(tmp / "logs", "smoke")[("Walker-v0", "amorpheus", 1)]
+            rec = cluster.read_records(tmp / "logs", "smoke")[("Walker-v0", "amorpheus", 1, "paper")]
             tasks = _children(int(rec["job_id"]))      # the controller's child: the job's python process
             if tasks:
                 rows_at_signal = _rows(csv1)
