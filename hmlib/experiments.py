@@ -760,8 +760,10 @@ def _pos_int(text: str) -> int:
     return v
 
 
-def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
-    """Options of ``train`` / ``transfer`` / ``attention`` / ``export`` (``sweep``: :mod:`hmlib.sweep`)."""
+def add_run_arguments(parser: argparse.ArgumentParser, set_note: str = "transfer/attention need the training "
+                      "run's --set") -> None:
+    """``--profile``, ``--robots``, ``--set``, ``--results-dir``, ``--checkpoint-dir``: what names a
+    run's rows and checkpoints (the run commands here and ``sweep``, :mod:`hmlib.sweep`)."""
     parser.add_argument("--profile", default="cpu",
                         help="protocol profile: smoke, quick, cpu (default), paper; may carry PPO overrides "
                              "(cpu+node_stats=body, as --set writes it)")
@@ -771,9 +773,14 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                         help="override a PPOConfig field (repeatable, e.g. --set node_stats=body --set lr=3e-4); "
                              "the profile name then carries it (cpu+lr=0.0003+node_stats=body) in rows and "
-                             "checkpoint paths; transfer/attention need the training run's --set")
+                             f"checkpoint paths; {set_note}")
     parser.add_argument("--results-dir", default="results", help="results root (default results/)")
     parser.add_argument("--checkpoint-dir", default="checkpoints", help="checkpoint root (default checkpoints/)")
+
+
+def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
+    """Options of ``train`` / ``transfer`` / ``attention`` / ``export`` (``sweep``: :mod:`hmlib.sweep`)."""
+    add_run_arguments(parser)
     if command == "export":
         parser.add_argument("--task", required=True, choices=list(hmlib.TASKS))
         parser.add_argument("--method", required=True, choices=list(KNOWN_METHODS))

@@ -57,7 +57,7 @@ from hmlib.device import check_device
 from hmlib.experiments import (HM_METHODS, KNOWN_METHODS, checkpoint_path, read_rows, read_status, result_path,
                                validate)
 from hmlib.results import policy_path
-from hmlib.robots import ROBOT_SETS, resolve_robots
+from hmlib.robots import resolve_robots
 
 if TYPE_CHECKING:
     from hmlib.cluster import SlurmOptions
@@ -553,19 +553,9 @@ def _run_local(todo: Sequence[ChainPlan], prof: Profile, results_dir: str | Path
 def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     """Options of ``sweep``."""
     from hmlib.device import add_device_argument
-    from hmlib.experiments import _nonneg_int, _pos_int
+    from hmlib.experiments import _nonneg_int, _pos_int, add_run_arguments
 
-    parser.add_argument("--profile", default="cpu",
-                        help="protocol profile: smoke, quick, cpu (default), paper; may carry PPO overrides "
-                             "(cpu+node_stats=body, as --set writes it)")
-    parser.add_argument("--robots", default=None, choices=["default", *ROBOT_SETS],
-                        help="robot set of every chain: paper or hmlib; default: paper where the task has it, "
-                             "else hmlib")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
-                        help="override a PPOConfig field in every run (repeatable); the profile name then carries "
-                             "it (cpu+node_stats=body)")
-    parser.add_argument("--results-dir", default="results", help="results root (default results/)")
-    parser.add_argument("--checkpoint-dir", default="checkpoints", help="checkpoint root (default checkpoints/)")
+    add_run_arguments(parser, set_note="every run of the sweep gets it")
     parser.add_argument("--threads", type=_pos_int, default=None,
                         help="local: threads in total, split over the workers (default HMLIB_THREADS or 2); "
                              "submitit: the default of --cpus")
