@@ -716,7 +716,7 @@ def find_attention_runs(params: Params) -> list[tuple[str, str, int]]:
 STAGES: dict[str, tuple[str, ...]] = {
     "train": ("train",), "transfer": ("train", "transfer"), "attention": ("train", "attention"),
 }
-#: the sweep analyses attention on these only (hmlib.experiments.sweep)
+#: the sweep analyses attention on these only (hmlib.sweep.attention_applies)
 ATTENTION_TASKS: tuple[str, ...] = ("Pusher-v0",)
 ATTENTION_METHODS: tuple[str, ...] = ("hm-d", "hm-n", "hm-nd")
 
