@@ -1,8 +1,8 @@
 """One device switch for the whole bundle: ``--device cpu|cuda`` selects both the simulator's
 Taichi arch and torch's device.
 
-Every command that simulates or runs a model (train, transfer, attention, evaluate, sweep, the
-benchmarks) takes ``--device`` through :func:`add_device_argument` and checks it with
+Every command that simulates or runs a model (train, transfer, attention, evaluate, gallery, sweep,
+the benchmarks) takes ``--device`` through :func:`add_device_argument` and checks it with
 :func:`check_device` before any work. ``cpu`` is the tested path (bit-for-bit what the runs did
 before this switch existed); ``cuda`` puts the Taichi engine on ``ti.cuda`` and the models,
 rollout buffers and minibatches on ``cuda`` (the CUDA path has not been run: no GPU was lent to

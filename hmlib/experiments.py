@@ -1,6 +1,7 @@
 """The paper's three experiments as resumable runs, and the grid that runs them all.
 
-Python API (the CLI commands ``train``, ``transfer``, ``attention``, ``sweep`` call these):
+Python API (the CLI commands ``train``, ``transfer``, ``attention``, ``export`` call these; ``sweep``
+lives in :mod:`hmlib.sweep`):
 
 - :func:`train`: PPO on the task's training bodies; evaluation every ``eval_interval`` iterations
   (and at iteration 0) on every training body, deterministic (``eval_return``) and, unless

@@ -246,7 +246,8 @@ def print_plan(plans: Sequence[ChainPlan], prof: Profile, executor: str, workers
     """The plan table: chain, stages to run (with why), stages skipped as complete, estimated hours."""
     file = file or sys.stdout
     todo = [p for p in plans if p.run]
-    print(f"sweep plan: profile {prof.name}, executor {executor}, {len(plans)} chains, "
+    robot_sets = "/".join(sorted({p.robots for p in plans})) or "-"
+    print(f"sweep plan: profile {prof.name}, robots {robot_sets}, executor {executor}, {len(plans)} chains, "
           f"{len(plans) - len(todo)} complete, {len(todo)} to run", file=file)
     w = max([len(p.name) for p in plans] + [5])
     print(f"  {'chain':<{w}}  {'to run':<44}  {'skipped (complete)':<26}  est. h", file=file)
