@@ -331,8 +331,8 @@ class ChainJob(_Checkpointable):
 
     def command(self, stage: str, threads: int) -> list[str]:
         """The ``python -m hmlib`` arguments of ``stage`` (the same for every executor)."""
-        args = [stage, "--task", self.task, "--method", self.method, "--seed", str(self.seed), "--profile",
-                self.profile, "--robots", self.robots, "--results-dir", self.results_dir, "--checkpoint-dir",
+        args = [stage, "--task", self.task, "--method", self.method, "--seed", str(self.seed), "--robots",
+                self.robots, "--profile", self.profile, "--results-dir", self.results_dir, "--checkpoint-dir",
                 self.checkpoint_dir, "--threads", str(threads), "--no-progress"]
         if self.device != "cpu":
             args += ["--device", self.device]
