@@ -169,7 +169,8 @@ class Policy:
             copies = int(cfg.get("finetune_n_envs") or ppo.get("n_envs") or 1)
             fresh = [np.asarray(bodies[i]) for i in new]
             tmp = norm.for_new_bodies(len(fresh))
-            env = VecEnv(task or self.task, fresh, copies=copies, seed=EVAL_SEED, arch=sim_arch(device), threads=threads)
+            env = VecEnv(task or self.task, fresh, copies=copies, seed=EVAL_SEED, arch=sim_arch(device),
+                         threads=threads)
             try:
                 gather_obs_stats(env, self.model, tmp, fresh, int(ppo.get("n_steps", 128)), EVAL_SEED, device)
             finally:

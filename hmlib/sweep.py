@@ -10,10 +10,10 @@ Pusher-v0 and the HM methods). ``python -m hmlib sweep`` (and :func:`sweep`):
    clone without ``checkpoints/``, when the committed results hold it (train / transfer: rows of
    this profile name and robot set at the final iteration for every body, plus the exported policy
    ``<results>/policies/<profile>/<robots>/<task>/<method>/seed<S>[-finetune].pt``,
-   :func:`policy_exported`; attention: its CSV rows of this profile and robot set and its NPZ). Incomplete stages resume from their checkpoint if it is there, else start
-   over; ``rerun`` forces every selected stage to start over. The plan (chain, stages to run,
-   stages skipped, estimated hours from :data:`hmlib.config.MEASURED_COST`) is printed first;
-   ``dry_run`` stops there.
+   :func:`policy_exported`; attention: its CSV rows of this profile and robot set and its NPZ).
+   Incomplete stages resume from their checkpoint if it is there, else start over; ``rerun``
+   forces every selected stage to start over. The plan (chain, stages to run, stages skipped,
+   estimated hours from :data:`hmlib.config.MEASURED_COST`) is printed first; ``dry_run`` stops there.
 2. **runs** each chain as a :class:`ChainJob`, which runs the stages as ``python -m hmlib <stage>``
    subprocesses with the same arguments whatever the executor:
 

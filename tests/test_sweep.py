@@ -113,7 +113,8 @@ def test_estimates_come_from_the_measured_table():
     scaled, measured = sw.stage_seconds(get_profile("paper"), "metamorph", "train")
     assert not measured and scaled > sw.stage_seconds(get_profile("paper"), "hm-d", "train")[0]
     # a profile with PPO overrides is estimated from its base profile's rows
-    assert sw.stage_seconds(get_profile("cpu+node_stats=body"), "hm-d", "train") == sw.stage_seconds(CPU, "hm-d", "train")
+    assert sw.stage_seconds(get_profile("cpu+node_stats=body"), "hm-d", "train") == \
+        sw.stage_seconds(CPU, "hm-d", "train")
     assert sw._makespan([3, 2, 2, 1], 2) == 4 and sw._makespan([3, 2, 2, 1], 1) == 8
 
 
