@@ -409,3 +409,56 @@ def test_baseline_type_embedding_option():
         plain = build(method, 2)
         out, _ = plain.actor(same, torch.stack([glob[0], glob[0]]), plain.graphs([a, b]))
         assert torch.allclose(out[0], out[1])              # the default baselines are type-blind
+
+
+# ----------------------------------------------------------------------------- bfloat16 compute
+
+
+@pytest.mark.parametrize("method,conv,nb", [("hm-d", "empty-source", 4), ("hm-n", "empty-source", 4),
+                                            ("hm-nd", "empty-source", 4), ("hm-d", "empty-target", 8)])
+def test_bf16_layer_equals_per_node_reference(method, conv, nb):
+    """The layer run in bfloat16 (float32 parameters, bf16 input) matches the float64 per-node
+    formula within bf16 rounding (8 bits of mantissa: relative error ~4e-3 per op)."""
+    torch.manual_seed(0)
+    ac = build(method, 2, convention=conv, neighbourhood=nb)
+    layer = ac.actor.layers[0]
+    bodies = _bodies()
+    graph = ac.graphs(bodies)
+    x = torch.randn(len(bodies), 25, 128)
+    y, _ = layer(x.bfloat16(), graph)
+    assert y.dtype == torch.bfloat16
+    kind = {"hm-d": "d", "hm-n": "n", "hm-nd": "nd"}[method]
+    ref_layer = build(method, 2, convention=conv, neighbourhood=nb).double()
+    ref_layer.load_state_dict(ac.state_dict())
+    for i, body in enumerate(bodies):
+        ref = _reference_layer(ref_layer.actor.layers[0], x[i].double(), body, kind, conv, nb)
+        upd, ref_upd = y[i].double() - x[i].bfloat16().double(), ref - x[i].double()  # the messages' part
+        err = (upd - ref_upd).abs().max().item()
+        assert err < 0.03 * ref_upd.abs().max().item(), f"body {i}: max error {err}"
+    # and it is not float32 in disguise: the bf16 result differs from the float32 one
+    y32, _ = layer(x, graph)
+    assert not torch.allclose(y.float(), y32, atol=1e-6)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_bf16_precision_keeps_float32_interface_and_parameters(method):
+    torch.manual_seed(0)
+    ac = build(method, 2).set_precision("bf16")
+    assert ac.precision == "bf16"
+    bodies = _bodies()
+    ids = np.array([0, 1, 2, 3, 1])
+    nodes, glob = _inputs(len(ids))
+    graph = ac.graphs(bodies)[ids]
+    a, lp, v = ac.act(nodes, glob, graph)
+    assert a.dtype == lp.dtype == v.dtype == torch.float32
+    lp2, _, v2 = ac.evaluate_actions(nodes, glob, graph, a)
+    (lp2.sum() + v2.sum()).backward()
+    assert all(p.dtype == torch.float32 for p in ac.parameters())
+    assert all(p.grad is None or p.grad.dtype == torch.float32 for p in ac.parameters())
+    mu32 = build(method, 2)
+    mu32.load_state_dict(ac.state_dict())
+    ref = mu32.mean_action(nodes, glob, graph)
+    got = ac.mean_action(nodes, glob, graph)
+    assert torch.allclose(got, ref, atol=0.05 * ref.abs().max().item() + 1e-3)
+    with pytest.raises(ValueError, match="precision"):
+        ac.set_precision("fp16")

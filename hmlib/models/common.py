@@ -1,11 +1,51 @@
-"""Building blocks shared by the networks: grouped per-type linear maps, MLPs, init helpers."""
+"""Building blocks shared by the networks: grouped per-type linear maps, MLPs, init helpers.
+
+Precision: every block runs in the dtype of its input (float32 or bfloat16). Parameters stay
+float32 (the master weights the optimiser updates); in bfloat16 each one is cast once per call,
+and that cast is part of the autograd graph, so gradients reach the float32 parameters as float32.
+In float32 the casts are no-ops and the numbers are those of the plain torch modules.
+"""
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Any, Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import nn
+
+
+def cast(p: torch.Tensor | None, dtype: torch.dtype) -> torch.Tensor | None:
+    """``p`` in ``dtype`` (differentiable; ``p`` itself when it already is)."""
+    if p is None or p.dtype == dtype:
+        return p
+    return p.to(dtype)
+
+
+def softmax(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """Softmax computed in float32 and returned in ``x``'s dtype (CPU's bfloat16 softmax over
+    short rows is ~3x slower than float32's, and less accurate)."""
+    if x.dtype not in (torch.bfloat16, torch.float16):
+        return torch.softmax(x, dim)
+    return torch.softmax(x.float(), dim).to(x.dtype)
+
+
+class Linear(nn.Linear):
+    """``nn.Linear`` that runs in its input's dtype (same parameters and state-dict keys)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dtype == self.weight.dtype:
+            return F.linear(x, self.weight, self.bias)
+        return F.linear(x, cast(self.weight, x.dtype), cast(self.bias, x.dtype))
+
+
+class LayerNorm(nn.LayerNorm):
+    """``nn.LayerNorm`` that runs in its input's dtype (same parameters and state-dict keys)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dtype == self.weight.dtype:
+            return super().forward(x)
+        return F.layer_norm(x, self.normalized_shape, cast(self.weight, x.dtype), cast(self.bias, x.dtype), self.eps)
 
 
 class TypedLinear(nn.Module):
@@ -30,7 +70,7 @@ class TypedLinear(nn.Module):
     def sorted_forward(self, segments: Sequence[torch.Tensor]) -> torch.Tensor:
         """segments[t]: [n_t, ..., d_in] rows of type t (type-sorted order) -> [sum n_t, ..., d_out]."""
         outs = []
-        ws, bs = self.unbound()
+        ws, bs = self.unbound(segments[0].dtype if len(segments) else self.weight.dtype)
         for t, seg in enumerate(segments):
             if seg.shape[0] == 0:
                 continue
@@ -43,22 +83,55 @@ class TypedLinear(nn.Module):
                 outs.append(seg @ ws[r] + bs[r])
         return torch.cat(outs, 0)
 
-    def unbound(self) -> tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]]:
-        """Per-type weight and bias views (``unbind``: one backward op, not one zero-filled
-        gradient per indexed type)."""
-        return self.weight.unbind(0), self.bias.unbind(0)
+    def unbound(self, dtype: torch.dtype | None = None) -> tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]]:
+        """Per-type weight and bias views in ``dtype`` (default: the parameters'); ``unbind``: one
+        backward op, not one zero-filled gradient per indexed type; one cast for all types."""
+        if dtype is None or dtype == self.weight.dtype:
+            return self.weight.unbind(0), self.bias.unbind(0)
+        return cast(self.weight, dtype).unbind(0), cast(self.bias, dtype).unbind(0)
 
 
-def split_sorted(x_flat: torch.Tensor, perm: torch.Tensor, counts: list[int]) -> tuple[torch.Tensor, ...]:
-    """Rows of ``x_flat`` [N, ...] in type-sorted order, split into per-type segments (views)."""
-    return x_flat.index_select(0, perm).split(counts, 0)
+class _GatherRows(torch.autograd.Function):
+    """``x.index_select(0, idx)`` for a permutation ``idx`` whose inverse ``inv`` is known: the
+    backward is the gather by ``inv`` (the same numbers as index_select's scatter-add backward,
+    without its zero-fill and scatter)."""
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor, idx: torch.Tensor, inv: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(inv)
+        return x.index_select(0, idx)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None, None]:
+        (inv,) = ctx.saved_tensors
+        return grad.index_select(0, inv), None, None
+
+
+def permute_rows(x: torch.Tensor, idx: torch.Tensor, inv: torch.Tensor) -> torch.Tensor:
+    """Rows of ``x`` [N, ...] in the order of the permutation ``idx`` [N] (``inv`` its inverse)."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return _GatherRows.apply(x, idx, inv)
+    return x.index_select(0, idx)
+
+
+def split_sorted(x_flat: torch.Tensor, perm: torch.Tensor, counts: list[int],
+                 inv: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
+    """Rows of ``x_flat`` [N, ...] in type-sorted order, split into per-type segments (views);
+    (perm, inv, counts) = ``GraphBatch.type_groups()`` (with ``inv`` the backward is a gather)."""
+    rows = x_flat.index_select(0, perm) if inv is None else permute_rows(x_flat, perm, inv)
+    return rows.split(counts, 0)
+
+
+def unsort(x_sorted: torch.Tensor, perm: torch.Tensor, inv: torch.Tensor) -> torch.Tensor:
+    """Type-sorted rows [N, ...] back in the batch's cell order (inverse of :func:`split_sorted`)."""
+    return permute_rows(x_sorted, inv, perm)
 
 
 def mlp(sizes: Sequence[int], act: type[nn.Module] = nn.ReLU, final_act: bool = False) -> nn.Sequential:
     """Linear layers of ``sizes`` with ``act`` between (and after the last if ``final_act``)."""
     layers: list[nn.Module] = []
     for i in range(len(sizes) - 1):
-        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        layers.append(Linear(sizes[i], sizes[i + 1]))
         if i < len(sizes) - 2 or final_act:
             layers.append(act())
     return nn.Sequential(*layers)

@@ -34,8 +34,17 @@ import torch.nn.functional as F
 from torch import nn
 
 from hmlib import morphology as M
-from hmlib.models.common import Decoder, TypedLinear, mlp, split_sorted
+from hmlib.models.common import Decoder, LayerNorm, TypedLinear, cast, mlp, split_sorted, unsort
 from hmlib.models.graph import CELLS, GraphBatch, RelationLayout, slot_neighbours
+
+
+def slot_softmax(scores: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Softmax over the last (neighbour-slot) axis, 0 on masked slots: scores [..., S], mask
+    broadcastable bool. Written out in float32: torch's softmax over rows of 4 costs ~30x more
+    per element than these few vectorised ops (bfloat16 scores are upcast and the result cast back)."""
+    s = (scores.float() if scores.dtype in (torch.bfloat16, torch.float16) else scores).masked_fill(~mask, -1e9)
+    e = (s - s.amax(-1, keepdim=True)).exp() * mask
+    return (e / e.sum(-1, keepdim=True).clamp_min(1e-30)).to(scores.dtype)
 
 
 class HGTLayer(nn.Module):
@@ -95,10 +104,10 @@ class HGTLayer(nn.Module):
             return u @ e[0]
         return (u.transpose(0, 1) @ e).transpose(0, 1)
 
-    def _src_messages(self, sigma: int) -> torch.Tensor:
+    def _src_messages(self, sigma: int, dtype: torch.dtype) -> torch.Tensor:
         """Message matrices a source of type sigma uses, side by side over the contexts:
         [he, d_k, n_ctx * d_k]."""
-        e = self.msg.index_select(0, self.ctx_ids[sigma])  # [n_ctx, he, dk, dk]
+        e = cast(self.msg, dtype).index_select(0, self.ctx_ids[sigma])  # [n_ctx, he, dk, dk]
         return e.permute(1, 2, 0, 3).reshape(e.shape[1], self.dk, -1)
 
     def _columns(self, g: GraphBatch) -> torch.Tensor:
@@ -114,7 +123,8 @@ class HGTLayer(nn.Module):
     def _kvq(self, xs: tuple[torch.Tensor, ...]) -> torch.Tensor:
         """Type-sorted [k | v | q] rows [N, 3d]; zeros where a type has no such map."""
         d, parts = self.d, []
-        (wkv, bkv), (wq, bq) = self.kv.unbound(), self.q.unbound()
+        dt = next((seg.dtype for seg in xs), self.kv.weight.dtype)
+        (wkv, bkv), (wq, bq) = self.kv.unbound(dt), self.q.unbound(dt)
         for tau, seg in enumerate(xs):
             if seg.shape[0] == 0:
                 continue
@@ -132,40 +142,40 @@ class HGTLayer(nn.Module):
         """x: [B, C, d] -> ([B, C, d], attention [B, h, C, C] or None)."""
         b, c, d = x.shape
         h, dk, n_slots, n_ctx = self.h, self.dk, self.nbr.shape[1], self.n_ctx
-        perm, inv, counts = g.type_groups()
-        xs = split_sorted(x.reshape(b * c, d), perm, counts)
+        groups = g.type_groups()
+        perm, inv, counts = groups
+        xs = split_sorted(x.reshape(b * c, d), perm, counts, inv)
         kvq_sorted = self._kvq(xs)
-        kvq = kvq_sorted.index_select(0, inv).view(b, c, 3, h, dk)
+        kvq = unsort(kvq_sorted, perm, inv).view(b, c, 3, h, dk)
         kh, vh, qh = kvq.permute(2, 0, 3, 1, 4).contiguous().unbind(0)      # [B, h, C, dk] each
         # scores: one dense q k^T per (sample, head) (25 x 25, cheap), read at the S neighbour slots
         sd = qh @ kh.transpose(-1, -2)                                       # [B, h, C, C]
         nbr0 = self.nbr0.view(1, 1, c, n_slots).expand(b, h, c, n_slots)
         scores = sd.gather(3, nbr0) * (1.0 / math.sqrt(dk))                  # [B, h, C, S]
         mask = g.slot_mask().unsqueeze(1)                                    # [B, 1, C, S]
-        alpha = torch.softmax(scores.masked_fill(~mask, -1e9), -1) * mask    # [B, h, C, S]
+        alpha = slot_softmax(scores, mask)                                  # [B, h, C, S]
         if self.target_side:
-            aggs = self._aggregate_target_side(alpha, kvq, g, perm, counts)
+            aggs = self._aggregate_target_side(alpha, kvq, g, groups)
         else:
-            aggs = split_sorted(F.gelu(self._aggregate_source_side(alpha, vh, kvq_sorted, g, inv, counts)),
-                                perm, counts)
-        upd = self.out.sorted_forward(aggs).index_select(0, inv).view(b, c, d)  # 0 for non-targets
+            aggs = split_sorted(F.gelu(self._aggregate_source_side(alpha, vh, kvq_sorted, g, groups)), perm, counts, inv)
+        upd = unsort(self.out.sorted_forward(aggs), perm, inv).view(b, c, d)  # 0 for non-targets
         attn = None
         if return_attn:  # dense [B, h, C, C]: row = target, column = source
             attn = alpha.new_zeros(b, h, c, c).scatter_add(3, nbr0, alpha)
         return x + upd, attn
 
     def _aggregate_source_side(self, alpha: torch.Tensor, vh: torch.Tensor, kvq_sorted: torch.Tensor,
-                               g: GraphBatch, inv: torch.Tensor, counts: list[int]) -> torch.Tensor:
+                               g: GraphBatch, groups: tuple) -> torch.Tensor:
         """sum_s alpha_ts E[edge(t, s)] v_s with the messages formed per source: [B*C, d]."""
         b, h, c, n_slots = alpha.shape
         d, dk, n_ctx = self.d, self.dk, self.n_ctx
         # messages on the source side: m[b, h, s, ctx] = E[ctx_ids[type(s), ctx]] v_s
         if self.src_shared:
-            e = self._src_messages(self.src_types[0])                        # [he, dk, n_ctx*dk]
+            e = self._src_messages(self.src_types[0], vh.dtype)                        # [he, dk, n_ctx*dk]
             m = vh @ (e[0] if e.shape[0] == 1 else e.unsqueeze(0))           # [B, h, C, n_ctx*dk]
         else:
             parts = []
-            for sigma, seg in enumerate(kvq_sorted.split(counts, 0)):
+            for sigma, seg in enumerate(kvq_sorted.split(groups[2], 0)):
                 n = seg.shape[0]
                 if n == 0:
                     continue
@@ -173,9 +183,12 @@ class HGTLayer(nn.Module):
                     parts.append(seg.new_zeros(n, h, n_ctx * dk))
                     continue
                 v = seg[:, d:2 * d].reshape(n, h, dk)
-                e = self._src_messages(sigma)
-                parts.append(v @ e[0] if e.shape[0] == 1 else (v.transpose(0, 1) @ e).transpose(0, 1))
-            m = torch.cat(parts, 0).index_select(0, inv).view(b, c, h, n_ctx * dk).transpose(1, 2)
+                e = self._src_messages(sigma, v.dtype)
+                if e.shape[0] == 1:  # one 2-D matmul (a 3-D one would broadcast e to [n, dk, n_ctx*dk])
+                    parts.append((v.reshape(n * h, dk) @ e[0]).view(n, h, n_ctx * dk))
+                else:
+                    parts.append((v.transpose(0, 1) @ e).transpose(0, 1))
+            m = unsort(torch.cat(parts, 0), *groups[:2]).view(b, c, h, n_ctx * dk).transpose(1, 2)
         m = m.reshape(b, h, c * n_ctx, dk)
         # aggregation: relation-split attention [B, h, C, C * n_ctx] @ messages
         cols = self._columns(g).unsqueeze(1).expand(b, h, c, n_slots)
@@ -183,16 +196,17 @@ class HGTLayer(nn.Module):
         return (a_rel @ m).transpose(1, 2).reshape(b * c, d)                 # [B*C, d]
 
     def _aggregate_target_side(self, alpha: torch.Tensor, kvq: torch.Tensor, g: GraphBatch,
-                               perm: torch.Tensor, counts: list[int]) -> tuple[torch.Tensor, ...]:
+                               groups: tuple) -> tuple[torch.Tensor, ...]:
         """The same aggregate, GELU applied, per target type in type-sorted order: each target
         bins alpha * v of its slots by local edge type (RelationLayout) and applies its type's
         stacked [R * d_k, d_k] message matrices. Cheaper when sources have many contexts (ND)."""
         b, h, c, n_slots = alpha.shape
         d, dk, r = self.d, self.dk, self.layout.n_local
+        perm, inv, counts = groups
         v_ext = F.pad(kvq[:, :, 1], (0, 0, 0, 0, 0, 1))                      # [B, C + 1, h, dk]
         v_n = v_ext.index_select(1, self.nbr.view(-1)).view(b, c, n_slots, h, dk)
         u = alpha.permute(0, 2, 3, 1).contiguous().unsqueeze(-1) * v_n       # [B, C, S, h, dk]
-        us = split_sorted(u.view(b * c, n_slots, h, dk), perm, counts)
+        us = split_sorted(u.view(b * c, n_slots, h, dk), perm, counts, inv)
         rels = split_sorted(g.slot_rel.reshape(b * c, n_slots), perm, counts)
         out = []
         for tau, (seg, rel) in enumerate(zip(us, rels)):
@@ -202,7 +216,7 @@ class HGTLayer(nn.Module):
                 continue
             idx = rel.clamp_min(0).view(n, n_slots, 1, 1).expand(n, n_slots, h, dk)
             bins = seg.new_zeros(n, r, h, dk).scatter_add(1, idx, seg).transpose(1, 2).reshape(n, h, r * dk)
-            e = self.msg.index_select(0, self.groups[tau])                   # [R, he, dk, dk]
+            e = cast(self.msg, seg.dtype).index_select(0, self.groups[tau])  # [R, he, dk, dk]
             e = e.permute(1, 0, 2, 3).reshape(e.shape[1], r * dk, dk)
             out.append(F.gelu(self._msg_apply(bins, e).reshape(n, d)))
         return tuple(out)
@@ -225,7 +239,7 @@ class HeteroMorpheus(nn.Module):
         self.pos = nn.Parameter(torch.randn(CELLS, d_model) * pos_std)
         self.drop = nn.Dropout(dropout)
         self.layers = nn.ModuleList(HGTLayer(layout, d_model, heads, per_head_messages) for _ in range(n_layers))
-        self.norm = nn.LayerNorm(d_model)
+        self.norm = LayerNorm(d_model)
         self.glob = mlp([global_dim, *global_hidden], final_act=True)
         self.decoder = Decoder(d_model + global_hidden[-1], decoder_hidden)
 
@@ -235,8 +249,8 @@ class HeteroMorpheus(nn.Module):
         layer (input embedding first, before the norm)."""
         b, c, f = nodes.shape
         perm, inv, counts = g.type_groups()
-        x = torch.tanh(self.encoder.sorted_forward(split_sorted(nodes.reshape(b * c, f), perm, counts)))
-        x = self.drop(x.index_select(0, inv).view(b, c, -1) + self.pos)
+        x = torch.tanh(self.encoder.sorted_forward(split_sorted(nodes.reshape(b * c, f), perm, counts, inv)))
+        x = self.drop(unsort(x, perm, inv).view(b, c, -1) + cast(self.pos, x.dtype))
         attn, states = [], [x] if return_states else []
         for layer in self.layers:
             x, a = layer(x, g, return_attn)

@@ -4,6 +4,11 @@ Policy: independent Gaussians N(mu_i, 0.9) over the 25 cells; only actuator cell
 action of every other cell is 0 and does not enter the log-probability, which is summed over the
 actuator cells). Value: mean of the critic's per-cell outputs over the non-empty cells.
 Inputs: nodes [B, 25, 8] float32, globals [B, G] float32, graph = graphs[body_ids] (B rows).
+
+Precision: ``compute_dtype`` (float32 by default, or bfloat16; see :meth:`ActorCritic.set_precision`)
+is the dtype the two networks run in: inputs are cast to it, the per-cell outputs are returned to
+float32 before the Gaussian's log-probabilities, the value mean and everything downstream. The
+parameters stay float32 (master weights), and so do their gradients.
 """
 from __future__ import annotations
 
@@ -16,6 +21,7 @@ from torch import nn
 from hmlib.models.graph import CELLS, GraphBatch, RelationLayout, make_graph_batch
 
 ACTION_STD = 0.9
+PRECISIONS: dict[str, torch.dtype] = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
 
 class ActorCritic(nn.Module):
@@ -31,6 +37,28 @@ class ActorCritic(nn.Module):
         self.actor = factory()
         self.critic = factory()
         self.register_buffer("log_std", torch.tensor(math.log(action_std)))
+        self.compute_dtype: torch.dtype | None = None  # None: the inputs' dtype (fp32)
+
+    def set_precision(self, precision: str) -> "ActorCritic":
+        """Run the networks in ``precision`` ("fp32": the inputs' dtype | "bf16"); returns self."""
+        if precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {precision!r}; known: {', '.join(PRECISIONS)}")
+        self.compute_dtype = None if precision == "fp32" else PRECISIONS[precision]
+        return self
+
+    @property
+    def precision(self) -> str:
+        """The precision the networks run in ("fp32" | "bf16")."""
+        return "fp32" if self.compute_dtype is None else "bf16"
+
+    def _run(self, net: nn.Module, nodes: torch.Tensor, globals_: torch.Tensor, graph: GraphBatch,
+             return_attn: bool = False) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """``net`` in ``compute_dtype``: (per-cell outputs [B, 25] in the inputs' dtype, attention)."""
+        dt = self.compute_dtype
+        if dt is None or dt == nodes.dtype:
+            return net(nodes, globals_, graph, return_attn=return_attn)
+        out, attn = net(nodes.to(dt), globals_.to(dt), graph, return_attn=return_attn)
+        return out.to(nodes.dtype), attn
 
     # ---- graphs --------------------------------------------------------------------------------
     def graphs(self, bodies: Sequence[Any]) -> GraphBatch:
@@ -50,7 +78,7 @@ class ActorCritic(nn.Module):
                              "pass graphs[body_ids]")
 
     def _mean(self, nodes, globals_, graph) -> torch.Tensor:
-        mu, _ = self.actor(nodes, globals_, graph)
+        mu, _ = self._run(self.actor, nodes, globals_, graph)
         return mu * graph.act_mask  # [B, 25], 0 off the actuators
 
     def _log_prob(self, mu: torch.Tensor, action: torch.Tensor, graph: GraphBatch) -> torch.Tensor:
@@ -67,7 +95,7 @@ class ActorCritic(nn.Module):
     def value(self, nodes: torch.Tensor, globals_: torch.Tensor, graph: GraphBatch) -> torch.Tensor:
         """[B] mean of the critic's per-cell values over the non-empty cells."""
         self._check(nodes, globals_, graph)
-        v, _ = self.critic(nodes, globals_, graph)
+        v, _ = self._run(self.critic, nodes, globals_, graph)
         m = graph.node_mask.to(v.dtype)
         return (v * m).sum(-1) / m.sum(-1)
 
@@ -105,8 +133,8 @@ class ActorCritic(nn.Module):
         self._check(nodes, globals_, graph)
         if net not in ("actor", "critic"):
             raise ValueError(f"net must be 'actor' or 'critic', got {net!r}")
-        _, attn = getattr(self, net)(nodes, globals_, graph, return_attn=True)
-        return attn
+        _, attn = self._run(getattr(self, net), nodes, globals_, graph, return_attn=True)
+        return [a.to(nodes.dtype) for a in attn]
 
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())

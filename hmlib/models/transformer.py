@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from hmlib import morphology as M
-from hmlib.models.common import Decoder, mlp
+from hmlib.models.common import Decoder, LayerNorm, Linear, cast, mlp, softmax
 from hmlib.models.graph import CELLS, GraphBatch
 
 
@@ -26,10 +26,10 @@ class Block(nn.Module):
         if d_model % heads:
             raise ValueError(f"d_model {d_model} is not divisible by heads {heads}")
         self.h, self.dk = heads, d_model // heads
-        self.ln1, self.ln2 = nn.LayerNorm(d_model), nn.LayerNorm(d_model)
-        self.qkv = nn.Linear(d_model, 3 * d_model)
-        self.proj = nn.Linear(d_model, d_model)
-        self.ff = nn.Sequential(nn.Linear(d_model, ff), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ff, d_model))
+        self.ln1, self.ln2 = LayerNorm(d_model), LayerNorm(d_model)
+        self.qkv = Linear(d_model, 3 * d_model)
+        self.proj = Linear(d_model, d_model)
+        self.ff = nn.Sequential(Linear(d_model, ff), nn.ReLU(), nn.Dropout(dropout), Linear(ff, d_model))
         self.drop = nn.Dropout(dropout)
         self.p = dropout
         nn.init.xavier_uniform_(self.qkv.weight)
@@ -40,11 +40,12 @@ class Block(nn.Module):
                 ) -> tuple[torch.Tensor, torch.Tensor | None]:
         b, c, d = x.shape
         q, k, v = self.qkv(self.ln1(x)).view(b, c, 3, self.h, self.dk).permute(2, 0, 3, 1, 4)  # [B,h,C,dk]
-        if return_attn:
+        # bfloat16: explicit attention (CPU's bf16 scaled_dot_product_attention is ~4x slower)
+        if return_attn or x.dtype != torch.float32:
             s = (q @ k.transpose(-1, -2)) * (1.0 / math.sqrt(self.dk))
             if mask is not None:
                 s = s + mask
-            attn = torch.softmax(s, -1)
+            attn = softmax(s, -1)
             o = F.dropout(attn, self.p, self.training) @ v
         else:
             attn = None
@@ -55,8 +56,8 @@ class Block(nn.Module):
         return x, attn
 
 
-def _embed(d_in: int, d_model: int) -> nn.Linear:
-    lin = nn.Linear(d_in, d_model)
+def _embed(d_in: int, d_model: int) -> Linear:
+    lin = Linear(d_in, d_model)
     nn.init.uniform_(lin.weight, -0.1, 0.1)
     nn.init.zeros_(lin.bias)
     return lin
@@ -84,7 +85,7 @@ class TransformerNet(nn.Module):
             nn.init.normal_(self.types.weight, 0.0, 0.02)
         self.drop = nn.Dropout(dropout)
         self.layers = nn.ModuleList(Block(d_model, heads, ff, dropout) for _ in range(n_layers))
-        self.norm = nn.LayerNorm(d_model) if final_norm else None
+        self.norm = LayerNorm(d_model) if final_norm else None
         if global_mode == "decoder":
             self.glob = mlp([global_dim, *global_hidden], final_act=True)
             self.decoder = Decoder(d_model + global_hidden[-1], decoder_hidden)
@@ -100,9 +101,10 @@ class TransformerNet(nn.Module):
             inp = torch.cat([nodes, globals_.unsqueeze(1).expand(-1, c, -1)], -1)
         x = self.embed(inp) * self.scale
         if self.pos is not None:
-            x = x + self.pos
+            x = x + cast(self.pos, x.dtype)
         if self.types is not None:
-            x = x + self.types(g.types)
+            x = x + (self.types(g.types) if x.dtype == self.types.weight.dtype
+                     else cast(self.types.weight, x.dtype)[g.types])
         x = self.drop(x)
         mask = g.key_padding(x.dtype) if self.mask_empty else None
         attn = []
