@@ -462,3 +462,4 @@ def test_bf16_precision_keeps_float32_interface_and_parameters(method):
     assert torch.allclose(got, ref, atol=0.05 * ref.abs().max().item() + 1e-3)
     with pytest.raises(ValueError, match="precision"):
         ac.set_precision("fp16")
+
