@@ -90,6 +90,11 @@ class PPOConfig:
     eval_select: str = "deterministic"
     """Which evaluation picks ``best.pt`` and is logged: "deterministic" (mean action, ours) or
     "stochastic" (the paper's; needs eval_stochastic)."""
+    precision: str = "fp32"
+    """Compute precision of the networks in rollouts, evaluation and updates: "fp32", "bf16"
+    (bfloat16 compute, float32 master weights, Adam state, losses and statistics) or "auto" (bf16
+    where the CPU has bf16 matrix units or the GPU supports it, else fp32); see :mod:`hmlib.precision`.
+    Runs record the resolved value (checkpoint identity, results column ``precision``)."""
 
     def __post_init__(self) -> None:
         for name in ("n_envs", "n_steps", "n_epochs", "minibatch_size"):
@@ -105,9 +110,13 @@ class PPOConfig:
             raise ValueError(f"PPOConfig.eval_select must be 'deterministic' or 'stochastic', got {self.eval_select!r}")
         if self.eval_select == "stochastic" and not self.eval_stochastic:
             raise ValueError("PPOConfig.eval_select='stochastic' needs eval_stochastic=True")
+        if self.precision not in PRECISION_CHOICES:
+            raise ValueError(f"PPOConfig.precision must be one of {', '.join(PRECISION_CHOICES)}, "
+                             f"got {self.precision!r}")
 
 
 NODE_STATS: tuple[str, ...] = ("kind", "cell", "body")
+PRECISION_CHOICES: tuple[str, ...] = ("fp32", "bf16", "auto")
 
 
 @dataclass(frozen=True)
@@ -151,7 +160,8 @@ class Profile:
 
 PAPER = Profile(
     name="paper",
-    ppo=PPOConfig(n_envs=16, n_steps=128, n_epochs=4, minibatch_size=170, lr=1e-4, clip_coef=0.1),
+    ppo=PPOConfig(n_envs=16, n_steps=128, n_epochs=4, minibatch_size=170, lr=1e-4, clip_coef=0.1,
+                  precision="auto"),
     n_train_bodies=15, n_unseen_bodies=10, iterations=1000, eval_interval=50,
     finetune_iterations=500, seeds=(0, 1, 2, 3, 4), catcher_eval_episodes=4,
 )
@@ -171,7 +181,8 @@ CPU = Profile(
 # 15-50 s per iteration, one run (70 training + 35 fine-tuning iterations) = 0.3-1.3 h on one thread.
 QUICK = Profile(
     name="quick",
-    ppo=PPOConfig(n_envs=2, n_steps=128, n_epochs=2, minibatch_size=256, lr=3e-4, clip_coef=0.2),
+    ppo=PPOConfig(n_envs=2, n_steps=128, n_epochs=2, minibatch_size=256, lr=3e-4, clip_coef=0.2,
+                  precision="auto"),
     n_train_bodies=15, n_unseen_bodies=10, iterations=70, eval_interval=10,
     finetune_iterations=35, seeds=(0,), catcher_eval_episodes=2,
 )

@@ -56,12 +56,13 @@ import numpy as np
 import hmlib
 from hmlib.config import Profile, get_profile, parse_overrides, profile_with_overrides, threads_from_env
 from hmlib.policies import EVAL_SEED  # noqa: F401  the evaluation envs' reset seed (Catcher offsets per episode index)
+from hmlib.precision import resolve as resolve_precision
 from hmlib.results import ATTENTION_COLUMNS, RESULT_COLUMNS, policy_path, result_path  # noqa: F401 (the layout)
 from hmlib.results import stable_rank  # noqa: F401  (re-exported: sr(A) = ||A||_F^2 / ||A||_2^2)
 from hmlib.robots import ROBOT_SETS, resolve_robots
 
 #: what rows written before a column existed read as (made with the generated set, no stochastic eval)
-LEGACY_DEFAULTS: dict[str, str] = {"robots": "hmlib", "eval_return_stochastic": ""}
+LEGACY_DEFAULTS: dict[str, str] = {"robots": "hmlib", "eval_return_stochastic": "", "precision": "fp32"}
 EXTRA_METHODS: tuple[str, ...] = ("hm-nd",)
 KNOWN_METHODS: tuple[str, ...] = tuple(hmlib.METHODS) + EXTRA_METHODS
 HM_METHODS: tuple[str, ...] = ("hm-d", "hm-n", "hm-nd")
@@ -135,7 +136,7 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 
 def read_rows(path: Path) -> list[dict[str, str]]:
     """Rows of a results CSV (empty list if absent); columns a row's file predates read as
-    :data:`LEGACY_DEFAULTS` (``robots`` "hmlib", ``eval_return_stochastic`` empty)."""
+    :data:`LEGACY_DEFAULTS` (``robots`` "hmlib", ``eval_return_stochastic`` empty, ``precision`` "fp32")."""
     if not path.exists():
         return []
     with open(path, newline="") as f:
@@ -264,7 +265,7 @@ def _bodies_tensor(bodies: Sequence[np.ndarray]) -> Any:
 def _check_identity(ck: dict[str, Any], expect: dict[str, Any], path: Path) -> None:
     """Refuse a checkpoint of another task/method/seed/profile/config/body set (clear message)."""
     problems = []
-    for key in ("kind", "task", "method", "seed", "profile", "robots"):
+    for key in ("kind", "task", "method", "seed", "profile", "robots", "precision"):
         if ck.get(key) != expect[key]:
             problems.append(f"{key}: checkpoint has {ck.get(key)!r}, this run wants {expect[key]!r}")
     if ck.get("config") != expect["config"]:
@@ -353,7 +354,7 @@ def _ppo_loop(stage: _Stage, trainer: Any, evaluator: Any, ident: dict[str, Any]
                      robots=ident["robots"], phase=stage.phase, iteration=it, env_steps=trainer.env_steps, body=b,
                      split=stage.split, eval_return=repr(float(per_body[b])),
                      eval_return_stochastic="" if stoch is None else repr(float(stoch[b])),
-                     wall_s=w, version=hmlib.__version__)
+                     precision=ident["precision"], wall_s=w, version=hmlib.__version__)
                 for b in range(len(per_body))]
         _append_rows(stage.csv_path, rows, RESULT_COLUMNS)
         mean = float((stoch if profile.ppo.eval_select == "stochastic" else per_body).mean())
@@ -412,8 +413,10 @@ def _prepare_stage(stage: _Stage, ident: dict[str, Any], profile: Profile, resum
 
 
 def _ident(kind: str, task: str, method: str, seed: int, profile: Profile, bodies: Sequence[np.ndarray],
-           robots: str) -> dict:
+           robots: str, device: str = "cpu") -> dict:
+    """A run's identity (checkpoints refuse another): also the resolved compute precision."""
     return dict(kind=kind, task=task, method=method, seed=int(seed), profile=profile.name, robots=robots,
+                precision=resolve_precision(profile.ppo.precision, device),
                 config=profile.to_dict(), bodies=_bodies_tensor(bodies))
 
 
@@ -448,13 +451,13 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
     if resume and st and st.get("complete") and stage.latest.exists():
         _check_identity(load_checkpoint(stage.latest), _ident("train", task, method, seed, prof,
                                                               robot_bodies(task, "train", prof.n_train_bodies,
-                                                                           robots), robots),
+                                                                           robots), robots, device),
                         stage.latest)
         print(f"train {task} {method} seed{seed} ({prof.name}, {robots} robots) is complete: nothing to do")
         _export_if_missing(results_dir, checkpoint_dir, prof, task, method, seed, finetune=False, robots=robots)
         return stage.csv_path
     bodies = robot_bodies(task, "train", prof.n_train_bodies, robots)
-    ident = _ident("train", task, method, seed, prof, bodies, robots)
+    ident = _ident("train", task, method, seed, prof, bodies, robots, device)
     state = _prepare_stage(stage, ident, prof, resume, overwrite)
     _seed_everything(seed)
     env = make_vecenv(task, bodies, prof.ppo.n_envs, seed, n_threads, arch)
@@ -517,9 +520,9 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
         return stage.csv_path
     trained = load_checkpoint(src)
     _check_identity(trained, _ident("train", task, method, seed, prof,
-                                    robot_bodies(task, "train", prof.n_train_bodies, robots), robots), src)
+                                    robot_bodies(task, "train", prof.n_train_bodies, robots), robots, device), src)
     bodies = robot_bodies(task, "unseen", prof.n_unseen_bodies, robots)
-    ident = _ident("finetune", task, method, seed, prof, bodies, robots)
+    ident = _ident("finetune", task, method, seed, prof, bodies, robots, device)
     ident["source"] = source
     state = _prepare_stage(stage, ident, prof, resume, overwrite)
     ft_seed = _derived_seed(seed, 2)
@@ -648,6 +651,7 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
     env = make_vecenv(task, [the_body], 1, EVAL_SEED, n_threads, arch)
     model = build_model(method, env.global_dim, prof.model_overrides)
     model.load_state_dict(trained["trainer"]["model"])
+    model.set_precision(trained["precision"])  # the run's own (its identity was checked above)
     model.eval()
     obs_norm = ObsNormalizer(env.global_dim)
     obs_norm.load_state_dict(trained["trainer"]["obs_norm"])

@@ -82,7 +82,7 @@ def from_checkpoint(ck: dict[str, Any], train_bodies: Sequence[np.ndarray], unse
     return dict(
         kind=KIND, format=FORMAT, version=hmlib.__version__,
         task=str(ck["task"]), method=str(ck["method"]), seed=int(ck["seed"]), profile=str(ck["profile"]),
-        robots=str(ck.get("robots", LEGACY_ROBOTS)),
+        robots=str(ck.get("robots", LEGACY_ROBOTS)), precision=str(ck.get("precision", "fp32")),
         phase="finetune" if ck.get("kind") == "finetune" else "train",
         iteration=int(ck["iteration"]), env_steps=int(trainer.get("env_steps", 0)),
         global_dim=int(obs_norm["global_dim"]), model_overrides=dict(config.get("model_overrides") or {}),
@@ -271,6 +271,7 @@ def _build(data: dict[str, Any], path: Path | None) -> Policy:
             model = build(str(data["method"]), int(data["global_dim"]), **dict(data["model_overrides"]))
         model.actor.load_state_dict({k: (v.float() if v.is_floating_point() else v)
                                      for k, v in data["actor"].items()})
+        model.set_precision(str(data.get("precision", "fp32")))  # the run's compute precision
         model.eval()
         obs_norm = ObsNormalizer(int(data["global_dim"]))
         obs_norm.load_state_dict(data["obs_norm"])

@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from hmlib.config import PPOConfig
+from hmlib.precision import resolve as resolve_precision
 
 N_CELLS = 25
 NODE_DIM = 8
@@ -363,7 +364,9 @@ class PPOTrainer:
     """PPO on one VecEnv of many bodies with one ActorCritic.
 
     ``env`` follows the ``hmlib.sim.VecEnv`` contract (built over ``bodies`` with ``cfg.n_envs``
-    copies each); ``model`` the ``ActorCritic`` contract. ``obs_norm``: pass one to share/freeze
+    copies each); ``model`` the ``ActorCritic`` contract; the trainer sets the model's precision to
+    ``cfg.precision`` resolved (``self.precision``: the networks' compute dtype in rollouts,
+    evaluations of this model and updates; everything else stays float32). ``obs_norm``: pass one to share/freeze
     statistics (transfer); ``freeze_obs=True`` never updates them. ``total_iterations`` is only used
     by ``cfg.anneal_lr``. Determinism: the trainer's own randomness (minibatch permutations) uses a
     torch.Generator seeded with ``seed``; action sampling uses the global torch RNG (seed it).
@@ -375,6 +378,9 @@ class PPOTrainer:
         self.env, self.model, self.cfg = env, model, cfg
         self.bodies = [np.asarray(b) for b in bodies]
         self.device = torch.device(device)
+        self.precision = resolve_precision(cfg.precision, self.device.type)  # "fp32" | "bf16"
+        if hasattr(model, "set_precision"):
+            model.set_precision(self.precision)
         self.n_bodies = len(self.bodies)
         self.body_index = np.asarray(env.body_index, dtype=np.int64)  # [E]
         self.num_envs = int(env.num_envs)

@@ -49,10 +49,10 @@ KINDS: dict[str, tuple[str, str]] = {  # kind -> (phase, split)
 #: columns of a train/transfer CSV, in the order :mod:`hmlib.experiments` writes them
 RESULT_COLUMNS: tuple[str, ...] = (
     "task", "method", "seed", "profile", "robots", "phase", "iteration", "env_steps", "body", "split",
-    "eval_return", "eval_return_stochastic", "wall_s", "version",
+    "eval_return", "eval_return_stochastic", "precision", "wall_s", "version",
 )
 #: columns added later: a file without them is accepted, its rows take these values
-OPTIONAL_COLUMNS: dict[str, Any] = {"robots": "hmlib", "eval_return_stochastic": math.nan}
+OPTIONAL_COLUMNS: dict[str, Any] = {"robots": "hmlib", "eval_return_stochastic": math.nan, "precision": "fp32"}
 #: what every train/transfer CSV must have
 REQUIRED_COLUMNS: tuple[str, ...] = tuple(c for c in RESULT_COLUMNS if c not in OPTIONAL_COLUMNS)
 #: notebook ``metric`` -> results column

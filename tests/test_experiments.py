@@ -286,12 +286,13 @@ def test_old_results_file_is_upgraded_when_a_run_appends(tmp_path):
     p.write_text("task,method,seed,profile,phase,iteration,env_steps,body,split,eval_return,wall_s,version\n"
                  "Walker-v0,hm-d,0,quick,train,0,0,0,train,0.5,1.0,0.1.0\n")
     row = dict(task="Walker-v0", method="hm-d", seed=0, profile="cpu", robots="paper", phase="train", iteration=0,
-               env_steps=0, body=0, split="train", eval_return="0.25", eval_return_stochastic="0.75", wall_s=1,
-               version="x")
+               env_steps=0, body=0, split="train", eval_return="0.25", eval_return_stochastic="0.75",
+               precision="bf16", wall_s=1, version="x")
     ex._append_rows(p, [row], ex.RESULT_COLUMNS)
     rows = _rows(p)
     assert tuple(rows[0]) == ex.RESULT_COLUMNS and len(rows) == 2
     assert (rows[0]["robots"], rows[0]["eval_return_stochastic"], rows[0]["eval_return"]) == ("hmlib", "", "0.5")
+    assert (rows[0]["precision"], rows[1]["precision"]) == ("fp32", "bf16")
     ex._keep_rows(p, "cpu", "hmlib", -1)                            # another set's rows: untouched
     assert len(_rows(p)) == 2
     ex._keep_rows(p, "cpu", "paper", -1)

@@ -1,9 +1,12 @@
 """Model throughput and size.
 
-``python -m hmlib bench model --method hm-d --batch 170``: train_samples_per_s (forward +
-backward + grad clip + Adam step of actor and critic, a PPO-style loss, minibatches that mix
-bodies) and infer_samples_per_s (actor + critic forward, no grad, batch ``--infer-batch`` = 240);
-the last line is one JSON object.
+``python -m hmlib bench model --method hm-d --batch 170 [--precision fp32|bf16|both]``:
+train_samples_per_s (forward + backward + grad clip + Adam step of actor and critic, a PPO-style
+loss, minibatches that mix bodies) and infer_samples_per_s (actor + critic forward, no grad, batch
+``--infer-batch`` = 240); the last line is one JSON object with its ``precision``. ``both``
+measures fp32 and bf16 side by side in one process (the same weights and data, ``--repeats``
+rounds alternating the two, medians), prints one JSON line per precision, and ends with the bf16
+line plus ``speedup_train`` / ``speedup_infer`` over fp32.
 ``python -m hmlib params``: parameter counts of every method (actor + critic and one network).
 """
 from __future__ import annotations
@@ -40,6 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--seconds", type=float, default=3.0, help="measuring time per phase")
     parser.add_argument("--warmup", type=int, default=3, help="untimed iterations per phase")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "both"],
+                        help="compute precision; both: fp32 and bf16 side by side")
+    parser.add_argument("--repeats", type=int, default=5, help="measuring rounds (median; alternating with both)")
 
 
 def param_table(global_dim: int = 2) -> list[dict[str, Any]]:
@@ -70,10 +76,19 @@ def _timed(fn, warmup: int, seconds: float) -> tuple[float, float, float, int]:
 
 
 def bench(method: str, batch: int = 170, infer_batch: int = 240, global_dim: int = 2, bodies: int = 15,
-          seconds: float = 3.0, warmup: int = 3, seed: int = 0) -> dict[str, Any]:
-    """One benchmark row (see the module docstring)."""
-    if batch < 1 or infer_batch < 1 or bodies < 1:
-        raise ValueError("batch, infer-batch and bodies must be >= 1")
+          seconds: float = 3.0, warmup: int = 3, seed: int = 0, precision: str = "fp32",
+          repeats: int = 1) -> dict[str, Any]:
+    """One benchmark row at ``precision`` (see the module docstring)."""
+    return bench_rows(method, batch, infer_batch, global_dim, bodies, seconds, warmup, seed, (precision,), repeats)[0]
+
+
+def bench_rows(method: str, batch: int = 170, infer_batch: int = 240, global_dim: int = 2, bodies: int = 15,
+               seconds: float = 3.0, warmup: int = 3, seed: int = 0, precisions: tuple[str, ...] = ("fp32",),
+               repeats: int = 1) -> list[dict[str, Any]]:
+    """One benchmark row per precision (see the module docstring): ``repeats`` rounds, each timing
+    every precision in turn for ``seconds / repeats`` per phase; figures are medians over rounds."""
+    if batch < 1 or infer_batch < 1 or bodies < 1 or repeats < 1:
+        raise ValueError("batch, infer-batch, bodies and repeats must be >= 1")
     torch.manual_seed(seed)
     rng = random.Random(seed)
     ac = build(method, global_dim)
@@ -108,18 +123,33 @@ def bench(method: str, batch: int = 170, infer_batch: int = 240, global_dim: int
     def infer_step() -> None:
         ac.act(inodes, iglob, igraph)
 
-    t_train, b_train, c_train, n_train = _timed(train_step, warmup, seconds)
-    t_inf, b_inf, c_inf, n_inf = _timed(infer_step, warmup, seconds)
-    return {"method": method, "batch": batch, "params": ac.n_params(),
-            "train_samples_per_s": round(batch / t_train, 1), "train_ms_per_step": round(1e3 * t_train, 2),
-            "infer_batch": infer_batch, "infer_samples_per_s": round(infer_batch / t_inf, 1),
-            "infer_ms_per_step": round(1e3 * t_inf, 2),
-            "best_train_samples_per_s": round(batch / b_train, 1),
-            "best_infer_samples_per_s": round(infer_batch / b_inf, 1),
-            "train_cpu_ms_per_step": round(1e3 * c_train, 2), "infer_cpu_ms_per_step": round(1e3 * c_inf, 2),
-            "threads": torch.get_num_threads(),
-            "global_dim": global_dim, "bodies": bodies, "torch": torch.__version__,
-            "iters": [n_train, n_inf]}
+    per = {p: {"train": [], "infer": [], "best_train": [], "best_infer": [], "cpu_train": [], "cpu_infer": [],
+               "iters": [0, 0]} for p in precisions}
+    for _ in range(repeats):
+        for p in precisions:
+            ac.set_precision(p)
+            r = per[p]
+            for phase, fn, k in (("train", train_step, 0), ("infer", infer_step, 1)):
+                t, b, c, n = _timed(fn, warmup, seconds / repeats)
+                r[phase].append(t)
+                r[f"best_{phase}"].append(b)
+                r[f"cpu_{phase}"].append(c)
+                r["iters"][k] += n
+    rows = []
+    for p in precisions:
+        r = {k: (float(np.median(v)) if k != "iters" else v) for k, v in per[p].items()}
+        rows.append({"method": method, "precision": p, "batch": batch, "params": ac.n_params(),
+                     "train_samples_per_s": round(batch / r["train"], 1), "train_ms_per_step": round(1e3 * r["train"], 2),
+                     "infer_batch": infer_batch, "infer_samples_per_s": round(infer_batch / r["infer"], 1),
+                     "infer_ms_per_step": round(1e3 * r["infer"], 2),
+                     "best_train_samples_per_s": round(batch / r["best_train"], 1),
+                     "best_infer_samples_per_s": round(infer_batch / r["best_infer"], 1),
+                     "train_cpu_ms_per_step": round(1e3 * r["cpu_train"], 2),
+                     "infer_cpu_ms_per_step": round(1e3 * r["cpu_infer"], 2),
+                     "threads": torch.get_num_threads(), "repeats": repeats,
+                     "global_dim": global_dim, "bodies": bodies, "torch": torch.__version__,
+                     "iters": r["iters"]})
+    return rows
 
 
 def run(args: argparse.Namespace) -> int:
@@ -132,7 +162,15 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"global_dim": args.global_dim, "threads": threads,
                           "params": {r["method"]: r["params"] for r in rows}}))
         return 0
-    row = bench(args.method, args.batch, args.infer_batch, args.global_dim, args.bodies, args.seconds,
-                args.warmup, args.seed)
-    print(json.dumps(row))
+    precisions = ("fp32", "bf16") if args.precision == "both" else (args.precision,)
+    rows = bench_rows(args.method, args.batch, args.infer_batch, args.global_dim, args.bodies, args.seconds,
+                      args.warmup, args.seed, precisions, args.repeats)
+    for r in rows[:-1]:
+        print(json.dumps(r))
+    last = rows[-1]
+    if len(rows) == 2:
+        f32 = rows[0]
+        last = dict(last, speedup_train=round(last["train_samples_per_s"] / f32["train_samples_per_s"], 2),
+                    speedup_infer=round(last["infer_samples_per_s"] / f32["infer_samples_per_s"], 2))
+    print(json.dumps(last))
     return 0

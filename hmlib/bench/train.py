@@ -1,9 +1,14 @@
 """PPO throughput: rollout (simulator + policy inference) and update, end to end.
 
-``python -m hmlib bench train --method hm-d --profile cpu [--task Walker-v0] [--iterations 1]``
-builds the profile's training setup (its bodies, envs, rollout length, epochs, minibatch), runs
-one short warm-up, then times ``--iterations`` full PPO iterations and one deterministic
-evaluation of the training bodies. The last line printed is one JSON object:
+``python -m hmlib bench train --method hm-d --profile cpu [--task Walker-v0] [--iterations 1]
+[--precision fp32|bf16|both] [--timed-epochs E]`` builds the profile's training setup (its bodies,
+envs, rollout length, epochs, minibatch), runs one short warm-up, then times ``--iterations`` full
+PPO iterations and one deterministic evaluation of the training bodies. ``--precision`` overrides
+the profile's (default: the profile's, resolved on this machine); ``both`` runs fp32 then bf16 in
+one process on the same setup and ends with the bf16 line plus ``speedup_vs_fp32``.
+``--timed-epochs E`` (< the profile's epochs) times only E update epochs and scales the update
+time to the profile's epoch count (an update's cost is linear in its gradient steps), to keep
+slow fp32 baselines short. The last line printed is one JSON object (with ``precision``):
 
 - ``env_steps_per_s``: env steps / rollout seconds (simulator + policy inference + normalisers);
 - ``samples_per_s``: batch size / (rollout + update) seconds, end to end;
@@ -34,6 +39,10 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch/Taichi threads (default HMLIB_THREADS or 2)")
     parser.add_argument("--no-eval", action="store_true", help="skip timing one evaluation")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--precision", default=None, choices=["fp32", "bf16", "auto", "both"],
+                        help="compute precision (default: the profile's); both: fp32 then bf16 side by side")
+    parser.add_argument("--timed-epochs", type=int, default=None,
+                        help="time only this many update epochs and scale to the profile's (default: all)")
 
 
 def _bodies(task: str, n: int, split: str = "train") -> tuple[list[np.ndarray], str]:
@@ -53,30 +62,54 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
-    from hmlib.experiments import build_model, make_vecenv, _make_evaluator
-    from hmlib.ppo import PPOTrainer, set_threads
+    from hmlib.ppo import set_threads
+    from hmlib.precision import resolve
 
     prof = get_profile(args.profile)
     if args.iterations < 1:
         raise SystemExit("error: --iterations must be >= 1")
+    if args.timed_epochs is not None and not 1 <= args.timed_epochs <= prof.ppo.n_epochs:
+        raise SystemExit(f"error: --timed-epochs must be in 1..{prof.ppo.n_epochs}")
     threads = int(args.threads) if args.threads else threads_from_env(prof.threads)
     os.environ["HMLIB_THREADS"] = str(threads)
     set_threads(threads)
+    wanted = args.precision or prof.ppo.precision
+    precisions = ["fp32", "bf16"] if wanted == "both" else [resolve(wanted)]
+    rows = [_measure(args, prof, threads, p) for p in precisions]
+    for r in rows[:-1]:
+        print(json.dumps(r))
+    last = rows[-1]
+    if len(rows) == 2:
+        last = dict(last, fp32_seconds_per_iteration=rows[0]["seconds_per_iteration"],
+                    speedup_vs_fp32=round(rows[0]["seconds_per_iteration"] / last["seconds_per_iteration"], 2))
+    print(json.dumps(last))
+    return 0
+
+
+def _measure(args: argparse.Namespace, prof: Any, threads: int, precision: str) -> dict[str, Any]:
+    """One timed setup at ``precision`` (see the module docstring)."""
+    from dataclasses import replace
+
+    import torch
+
+    from hmlib.experiments import _make_evaluator, build_model, make_vecenv
+    from hmlib.ppo import PPOTrainer
+
     torch.manual_seed(args.seed)
     bodies, source = _bodies(args.task, prof.n_train_bodies)
-    cfg = prof.ppo
+    cfg = replace(prof.ppo, precision=precision)
+    timed_cfg = cfg if args.timed_epochs is None else replace(cfg, n_epochs=args.timed_epochs)
     env = make_vecenv(args.task, bodies, cfg.n_envs, args.seed, threads)
     model = build_model(args.method, env.global_dim, dict(prof.model_overrides))
     trainer = PPOTrainer(env, model, bodies, cfg, seed=args.seed)
     trainer.reset_envs(args.seed)
     # warm-up: compile the simulator kernels and touch every code path once
-    from dataclasses import replace
-
     trainer.cfg = replace(cfg, n_steps=2, n_epochs=1)
     trainer.update(trainer.collect())
-    trainer.cfg = cfg
+    trainer.cfg = timed_cfg
     rollout_s = update_s = 0.0
     steps = 0
+    scale = cfg.n_epochs / timed_cfg.n_epochs
     for _ in range(args.iterations):
         t0 = time.perf_counter()
         ro = trainer.collect()
@@ -84,8 +117,8 @@ def run(args: argparse.Namespace) -> int:
         stats = trainer.update(ro)
         t2 = time.perf_counter()
         rollout_s += t1 - t0
-        update_s += t2 - t1
-        steps = int(stats["gradient_steps"])
+        update_s += (t2 - t1) * scale
+        steps = int(round(stats["gradient_steps"] * scale))
     n_iter = args.iterations
     batch = cfg.n_steps * env.num_envs
     spi = (rollout_s + update_s) / n_iter
@@ -96,15 +129,17 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         ev.evaluate(model, trainer.obs_norm)
         eval_s = time.perf_counter() - t0
+    env.close()
     n_evals = prof.iterations // prof.eval_interval + 1
     n_evals_ft = prof.finetune_iterations // prof.eval_interval + 1
     frac = prof.n_unseen_bodies / prof.n_train_bodies
     train_h = (prof.iterations * spi + n_evals * eval_s) / 3600
     transfer_h = (prof.finetune_iterations * spi * frac + n_evals_ft * eval_s * frac) / 3600
-    out: dict[str, Any] = {
-        "bench": "train", "method": args.method, "profile": prof.name, "task": args.task,
+    return {
+        "bench": "train", "method": args.method, "profile": prof.name, "task": args.task, "precision": precision,
         "bodies": len(bodies), "body_source": source, "num_envs": env.num_envs, "n_steps": cfg.n_steps,
-        "batch": batch, "n_epochs": cfg.n_epochs, "minibatch_size": cfg.minibatch_size, "gradient_steps": steps,
+        "batch": batch, "n_epochs": cfg.n_epochs, "timed_epochs": timed_cfg.n_epochs,
+        "minibatch_size": cfg.minibatch_size, "gradient_steps": steps,
         "iterations_timed": n_iter,
         "env_steps_per_s": round(batch * n_iter / rollout_s, 1),
         "samples_per_s": round(batch * n_iter / (rollout_s + update_s), 1),
@@ -114,5 +149,3 @@ def run(args: argparse.Namespace) -> int:
         "est_run_hours": round(train_h + transfer_h, 4),
         "threads": threads, "torch": torch.__version__, "version": hmlib.__version__,
     }
-    print(json.dumps(out))
-    return 0

@@ -1,0 +1,152 @@
+"""bf16 training: the same gradients as fp32 on a real rollout, float32 bookkeeping, determinism."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from hmlib import models, precision
+from hmlib.config import PPOConfig, get_profile
+from hmlib.ppo import PPOTrainer, compute_gae, policy_loss, value_loss
+from hmlib.robots import load_robot_set
+from hmlib.sim import VecEnv
+
+torch.set_num_threads(1)
+CFG = PPOConfig(n_envs=2, n_steps=16, n_epochs=1, minibatch_size=64, lr=3e-4, clip_coef=0.2)
+
+
+def _trainer(method: str, prec: str, seed: int = 0, n_bodies: int = 3) -> PPOTrainer:
+    bodies = load_robot_set("Walker-v0").train[:n_bodies]
+    torch.manual_seed(seed)
+    env = VecEnv("Walker-v0", bodies, copies=CFG.n_envs, seed=seed, threads=1)
+    model = models.build(method, env.global_dim)
+    tr = PPOTrainer(env, model, bodies, dataclasses.replace(CFG, precision=prec), seed=seed)
+    tr.reset_envs(seed)
+    return tr
+
+
+@pytest.fixture(scope="module")
+def rollout():
+    """One real fp32 rollout (normalised observations) of 3 Walker bodies x 2 envs x 16 steps."""
+    tr = _trainer("hm-d", "fp32")
+    ro = tr.collect()
+    tr.env.close()
+    return ro, tr.body_ids
+
+
+def _grads(model: models.ActorCritic, ro, body_ids, graphs) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flattened gradients of the PPO loss [actor params], [critic params] on the whole rollout."""
+    T, E = ro.rewards.shape
+    adv, ret = compute_gae(ro.rewards, ro.values, ro.dones, ro.last_value, 0.99, 0.95, ro.trunc_values)
+    n = T * E
+    ids = body_ids.repeat(T)
+    model.zero_grad(set_to_none=True)
+    lp, _, v = model.evaluate_actions(ro.nodes.reshape(n, 25, 8), ro.globals.reshape(n, -1), graphs[ids],
+                                      ro.actions.reshape(n, 25))
+    assert lp.dtype == v.dtype == torch.float32
+    adv = adv.reshape(n)
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    pg, _, _ = policy_loss(lp, ro.logprobs.reshape(n) + 0.05, adv, 0.2)   # ratio != 1: clipping active
+    vl = value_loss(v, ro.values.reshape(n), ret.reshape(n), 0.2, True)
+    (pg + 0.5 * vl).backward()
+    flat = [torch.cat([p.grad.reshape(-1) for p in net.parameters() if p.grad is not None])
+            for net in (model.actor, model.critic)]
+    assert all(f.dtype == torch.float32 for f in flat)
+    return flat[0], flat[1]
+
+
+@pytest.mark.parametrize("method", models.METHODS)
+def test_bf16_gradients_match_fp32_on_a_real_rollout(method, rollout):
+    ro, body_ids = rollout
+    torch.manual_seed(1)
+    model = models.build(method, 2)
+    graphs = model.graphs(load_robot_set("Walker-v0").train[:3])
+    a32, c32 = _grads(model.set_precision("fp32"), ro, body_ids, graphs)
+    a16, c16 = _grads(model.set_precision("bf16"), ro, body_ids, graphs)
+    cos = torch.nn.functional.cosine_similarity
+    ca, cc = float(cos(a32, a16, dim=0)), float(cos(c32, c16, dim=0))
+    assert ca >= 0.99 and cc >= 0.99, f"cosine actor {ca:.4f}, critic {cc:.4f}"
+    assert not torch.equal(a32, a16)  # bf16 really ran
+
+
+def test_bf16_training_is_deterministic_and_keeps_float32_state():
+    runs = []
+    for _ in range(2):
+        tr = _trainer("hm-d", "bf16", seed=3)
+        assert tr.precision == "bf16" and tr.model.precision == "bf16"
+        stats = tr.iterate()
+        tr.env.close()
+        runs.append((stats, tr.state_dict()))
+    (s1, d1), (s2, d2) = runs
+    assert s1.pg_loss == s2.pg_loss and s1.v_loss == s2.v_loss
+    for k, v in d1["model"].items():
+        assert v.dtype == torch.float32 or k == "log_std", k
+        assert torch.equal(v, d2["model"][k]), k
+    for st in d1["optimizer"]["state"].values():
+        assert st["exp_avg"].dtype == torch.float32 and st["exp_avg_sq"].dtype == torch.float32
+
+
+def test_bf16_and_fp32_differ_but_stay_close_after_one_iteration():
+    out = {}
+    for prec in ("fp32", "bf16"):
+        tr = _trainer("hm-d", prec, seed=5)
+        tr.iterate()
+        tr.env.close()
+        out[prec] = torch.cat([p.detach().reshape(-1) for p in tr.model.parameters()])
+    d = (out["fp32"] - out["bf16"]).abs().max().item()
+    assert 0 < d < 1e-2
+
+
+def test_precision_setting_is_validated_and_resolved():
+    with pytest.raises(ValueError, match="precision"):
+        PPOConfig(precision="fp16")
+    assert precision.resolve("fp32") == "fp32" and precision.resolve("bf16") == "bf16"
+    expect = "bf16" if precision.cpu_bf16_flags() else "fp32"
+    assert precision.resolve("auto", "cpu") == expect
+    assert get_profile("cpu").ppo.precision == "auto" and get_profile("paper").ppo.precision == "auto"
+    assert get_profile("smoke").ppo.precision == "fp32"
+
+
+def test_bench_model_measures_both_precisions_side_by_side(capsys):
+    import json
+
+    from hmlib.cli import main
+
+    assert main(["bench", "model", "--method", "hm-d", "--batch", "8", "--infer-batch", "8", "--seconds", "0",
+                 "--warmup", "0", "--threads", "1", "--precision", "both", "--repeats", "2"]) == 0
+    lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()[-2:]]
+    assert [x["precision"] for x in lines] == ["fp32", "bf16"]
+    assert lines[1]["speedup_train"] > 0 and lines[1]["speedup_infer"] > 0 and lines[1]["repeats"] == 2
+
+
+def test_bench_train_runs_both_precisions_and_reports_them(capsys):
+    import json
+
+    from hmlib.cli import main
+
+    assert main(["bench", "train", "--method", "hm-d", "--profile", "smoke", "--threads", "1", "--no-eval",
+                 "--precision", "both"]) == 0
+    lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()[-2:]]
+    assert [x["precision"] for x in lines] == ["fp32", "bf16"]
+    assert lines[1]["speedup_vs_fp32"] > 0 and lines[1]["fp32_seconds_per_iteration"] == lines[0]["seconds_per_iteration"]
+
+
+def test_runs_record_the_resolved_precision_and_resume_refuses_another(tmp_path, monkeypatch):
+    import csv
+
+    import hmlib.experiments as ex
+
+    kw = dict(profile="smoke+precision=auto", results_dir=tmp_path / "results", checkpoint_dir=tmp_path / "ck",
+              threads=1, progress=False, robots="hmlib")
+    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ("amx_bf16",))
+    path = ex.train("Walker-v0", "amorpheus", 0, iterations=2, **kw)
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    assert rows and {r["precision"] for r in rows} == {"bf16"}
+    ck = ex.load_checkpoint(ex.checkpoint_path(tmp_path / "ck", kw["profile"], "Walker-v0", "amorpheus", 0,
+                                               robots="hmlib") / "latest.pt")
+    assert ck["precision"] == "bf16"
+    assert all(v.dtype == torch.float32 for k, v in ck["trainer"]["model"].items() if v.is_floating_point())
+    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ())     # the same run on a CPU without bf16 units
+    with pytest.raises(ValueError, match="precision: checkpoint has 'bf16', this run wants 'fp32'"):
+        ex.train("Walker-v0", "amorpheus", 0, iterations=2, resume=True, **kw)
