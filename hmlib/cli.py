@@ -27,6 +27,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "sim": ("hmlib.bench.sim", "simulator env-steps/s"),
     "model": ("hmlib.bench.model", "model train/inference samples/s"),
     "train": ("hmlib.bench.train", "PPO rollout + update throughput"),
+    "learning": ("hmlib.bench.learning", "bf16 vs fp32 learning curves (three short Walker-v0 runs)"),
 }
 
 

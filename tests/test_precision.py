@@ -150,3 +150,20 @@ def test_runs_record_the_resolved_precision_and_resume_refuses_another(tmp_path,
     monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ())     # the same run on a CPU without bf16 units
     with pytest.raises(ValueError, match="precision: checkpoint has 'bf16', this run wants 'fp32'"):
         ex.train("Walker-v0", "amorpheus", 0, iterations=2, resume=True, **kw)
+
+
+@pytest.mark.slow
+def test_bench_learning_runs_the_three_runs_and_plots(tmp_path, capsys):
+    import json
+
+    from hmlib.cli import main
+
+    args = ["bench", "learning", "--profile", "smoke", "--iterations", "2", "--threads", "1",
+            "--results-dir", str(tmp_path / "r"), "--checkpoint-dir", str(tmp_path / "ck"),
+            "--figures-dir", str(tmp_path / "f")]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert (tmp_path / "f" / "precision_check.png").exists()
+    det = out["deterministic"]
+    assert det["iterations"] == [0, 2] and len(det["bf16"]) == 2 and isinstance(det["all_inside"], bool)
+    assert main(args + ["--plot-only"]) == 0          # complete runs are read, not rerun
