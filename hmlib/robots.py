@@ -327,12 +327,17 @@ def resolve_robots(task: str, robots: str | None = None) -> str:
     return robots
 
 
-def _load_paper_set(task: str, p: Path) -> RobotSet:
-    """The paper's set from its provenance JSON (``task``, ``source``, ``why``, ``train``, ``unseen``)."""
+def _read_json(p: Path) -> Any:
+    """The JSON document of a robot-set file (ValueError naming the file when it is not readable)."""
     try:
-        doc = json.loads(p.read_text())
+        return json.loads(p.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"robot set {p} is not readable JSON: {exc}") from None
+
+
+def _load_paper_set(task: str, p: Path) -> RobotSet:
+    """The paper's set from its provenance JSON (``task``, ``source``, ``why``, ``train``, ``unseen``)."""
+    doc = _read_json(p)
     try:
         if doc.get("task") != task:
             raise ValueError(f"robot set {p} is for {doc.get('task')!r}, not {task!r}")
@@ -358,10 +363,7 @@ def load_robot_set(task: str, path: Path | str | None = None, robots: str = "hml
     p = Path(path) if path is not None else robot_set_path(task)
     if not p.is_file():
         raise ValueError(f"no robot set for {task} at {p}: run `python -m hmlib robots --task {task}`")
-    try:
-        doc = json.loads(p.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"robot set {p} is not readable JSON: {exc}") from None
+    doc = _read_json(p)
     try:
         if doc.get("format") != FORMAT:
             raise ValueError(f"robot set {p}: format is {doc.get('format')!r}, expected {FORMAT!r}")

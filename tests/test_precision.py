@@ -165,5 +165,5 @@ def test_bench_learning_runs_the_three_runs_and_plots(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert (tmp_path / "f" / "precision_check.png").exists()
     det = out["deterministic"]
-    assert det["iterations"] == [0, 2] and len(det["bf16"]) == 2 and isinstance(det["all_inside"], bool)
+    assert det["iterations"] == [0, 2] and len(det["bf16_seed0"]) == 2 and isinstance(det["all_inside"], bool)
     assert main(args + ["--plot-only"]) == 0          # complete runs are read, not rerun

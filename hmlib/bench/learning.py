@@ -1,15 +1,16 @@
 """Does bf16 learn like fp32? Three short training runs and their curves.
 
-``python -m hmlib bench learning [--iterations 30] [--profile quick]`` trains Walker-v0 x hm-d for
-``--iterations`` iterations three times: fp32 seeds 0 and 1 (the seed-to-seed spread) and bf16
-seed 0, each as the profile with a ``precision`` override (profile names ``quick+precision=fp32``
+``python -m hmlib bench learning [--iterations 30] [--profile quick] [--fp32-seeds 0 1]
+[--bf16-seeds 0]`` trains Walker-v0 x hm-d for ``--iterations`` iterations: fp32 seeds 0 and 1 (the
+seed-to-seed spread) and bf16 seed 0 by default, each as the profile with a ``precision`` override (profile names ``quick+precision=fp32``
 and ``quick+precision=bf16``; an override equal to the profile's own value leaves its name), into ``--results-dir`` (default ``results/precision-check``, a tree
 of its own so these reduced runs never mix with the notebooks' results). Runs already complete
 there are not rerun (resumable: an interrupted run continues from its checkpoint). Then it plots
 the mean evaluation return over the training bodies against the iteration (both metrics) to
 ``figures/precision_check.{png,svg}`` and prints, as its last line, one JSON object: per run and
 evaluation the mean deterministic and stochastic returns, and whether the bf16 curve lies within
-the fp32 seed-to-seed band (at every evaluation, with a margin of that band's width / 2).
+the fp32 seed-to-seed band (each bf16 seed at every evaluation, with a margin of that band's
+width / 2).
 """
 from __future__ import annotations
 
@@ -18,7 +19,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-RUNS: tuple[tuple[str, int], ...] = (("fp32", 0), ("fp32", 1), ("bf16", 0))
 METRIC_COLUMNS: dict[str, str] = {"deterministic": "eval_return", "stochastic": "eval_return_stochastic"}
 
 
@@ -27,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--iterations", type=int, default=30)
     parser.add_argument("--task", default="Walker-v0")
     parser.add_argument("--method", default="hm-d")
+    parser.add_argument("--fp32-seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--bf16-seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--results-dir", default="results/precision-check")
     parser.add_argument("--checkpoint-dir", default="checkpoints/precision-check")
     parser.add_argument("--figures-dir", default="figures")
@@ -41,7 +43,7 @@ def curves(results_dir: str | Path, task: str, method: str, profile: str) -> Any
     from hmlib.results import read_results
 
     df = read_results(results_dir, "train", [task], [method])
-    names = {run_profile(task, method, 0, profile, [f"precision={p}"]).name: p for p, _ in RUNS}
+    names = {run_profile(task, method, 0, profile, [f"precision={p}"]).name: p for p in ("fp32", "bf16")}
     df = df[df["profile"].isin(list(names))]
     if df.empty:
         raise ValueError(f"{results_dir}: no rows of {sorted(names)} for {task} {method}: run the comparison first")
@@ -51,16 +53,22 @@ def curves(results_dir: str | Path, task: str, method: str, profile: str) -> Any
 
 
 def within_spread(cv: Any, metric: str) -> dict[str, Any]:
-    """bf16 seed 0 against the band spanned by the fp32 seeds at every common iteration."""
+    """Each bf16 seed against the band spanned by the fp32 seeds at every common iteration."""
     f = cv[cv["precision"] == "fp32"].pivot(index="iteration", columns="seed", values=metric)
-    b = cv[(cv["precision"] == "bf16") & (cv["seed"] == 0)].set_index("iteration")[metric]
-    its = [i for i in b.index if i in f.index and f.loc[i].notna().all()]
+    b = cv[cv["precision"] == "bf16"].pivot(index="iteration", columns="seed", values=metric)
+    its = [i for i in b.index if i in f.index and f.loc[i].notna().all() and b.loc[i].notna().all()]
     lo, hi = f.loc[its].min(axis=1), f.loc[its].max(axis=1)
     margin = (hi - lo) / 2
-    inside = [bool(lo[i] - margin[i] <= b[i] <= hi[i] + margin[i]) for i in its]
-    return {"iterations": [int(i) for i in its], "bf16": [round(float(b[i]), 4) for i in its],
-            "fp32_min": [round(float(lo[i]), 4) for i in its], "fp32_max": [round(float(hi[i]), 4) for i in its],
-            "inside_band": inside, "all_inside": all(inside)}
+    out: dict[str, Any] = {"iterations": [int(i) for i in its], "fp32_min": [round(float(lo[i]), 4) for i in its],
+                           "fp32_max": [round(float(hi[i]), 4) for i in its]}
+    inside_all = True
+    for seed in b.columns:
+        inside = [bool(lo[i] - margin[i] <= b.loc[i, seed] <= hi[i] + margin[i]) for i in its]
+        out[f"bf16_seed{seed}"] = [round(float(b.loc[i, seed]), 4) for i in its]
+        out[f"inside_band_seed{seed}"] = inside
+        inside_all &= all(inside)
+    out["all_inside"] = inside_all
+    return out
 
 
 def plot(cv: Any, task: str, method: str, profile: str, iterations: int):
@@ -68,12 +76,11 @@ def plot(cv: Any, task: str, method: str, profile: str, iterations: int):
 
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), sharex=True)
-    style = {("fp32", 0): ("#1f77b4", "-"), ("fp32", 1): ("#1f77b4", "--"), ("bf16", 0): ("#d62728", "-")}
+    colors = {"fp32": "#1f77b4", "bf16": "#d62728"}
     for ax, metric in zip(axes, METRIC_COLUMNS):
-        for (prec, seed), (color, ls) in style.items():
-            d = cv[(cv["precision"] == prec) & (cv["seed"] == seed)]
-            if len(d):
-                ax.plot(d["iteration"], d[metric], ls, color=color, marker="o", ms=3, label=f"{prec} seed {seed}")
+        for (prec, seed), d in cv.groupby(["precision", "seed"]):
+            ax.plot(d["iteration"], d[metric], ("-", "--", ":", "-.")[int(seed) % 4], color=colors[prec],
+                    marker="o", ms=3, label=f"{prec} seed {seed}")
         ax.set_title(f"{metric} evaluation")
         ax.set_xlabel("PPO iteration")
         ax.grid(alpha=0.3)
@@ -91,7 +98,8 @@ def run(args: argparse.Namespace) -> int:
     if args.iterations < 1:
         raise SystemExit("error: --iterations must be >= 1")
     if not args.plot_only:
-        for prec, seed in RUNS:
+        runs = [("fp32", s) for s in args.fp32_seeds] + [("bf16", s) for s in args.bf16_seeds]
+        for prec, seed in runs:
             ex.train(args.task, args.method, seed, profile=args.profile, overrides=[f"precision={prec}"],
                      results_dir=args.results_dir, checkpoint_dir=args.checkpoint_dir, resume=True,
                      threads=args.threads, iterations=args.iterations)
