@@ -40,9 +40,12 @@ from hmlib.models.graph import CELLS, GraphBatch, RelationLayout, slot_neighbour
 
 def slot_softmax(scores: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Softmax over the last (neighbour-slot) axis, 0 on masked slots: scores [..., S], mask
-    broadcastable bool. Written out in float32: torch's softmax over rows of 4 costs ~30x more
-    per element than these few vectorised ops (bfloat16 scores are upcast and the result cast back)."""
-    s = (scores.float() if scores.dtype in (torch.bfloat16, torch.float16) else scores).masked_fill(~mask, -1e9)
+    broadcastable bool. float32/float64: torch's softmax (the numbers of before bf16 existed).
+    bfloat16: written out in float32 (torch's softmax over rows of 4 costs ~30x more per element
+    than these few vectorised ops, and bf16 softmax is less accurate), the result cast back."""
+    if scores.dtype not in (torch.bfloat16, torch.float16):
+        return torch.softmax(scores.masked_fill(~mask, -1e9), -1) * mask
+    s = scores.float().masked_fill(~mask, -1e9)
     e = (s - s.amax(-1, keepdim=True)).exp() * mask
     return (e / e.sum(-1, keepdim=True).clamp_min(1e-30)).to(scores.dtype)
 
