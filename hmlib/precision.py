@@ -18,7 +18,6 @@ from pathlib import Path
 
 from hmlib.config import PRECISION_CHOICES as CHOICES  # "fp32", "bf16", "auto" (one list)
 
-PRECISIONS: tuple[str, ...] = ("fp32", "bf16")
 BF16_CPU_FLAGS: tuple[str, ...] = ("amx_bf16", "avx512_bf16")
 
 
