@@ -18,7 +18,7 @@ export OMP_NUM_THREADS ?= $(THREADS)
 export HMLIB_THREADS ?= $(THREADS)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup test smoke reproduce plan submit status figures clean
+.PHONY: help setup test smoke reproduce plan submit status figures fidelity clean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
@@ -58,6 +58,9 @@ status: setup ## per chain: done / running / failed (with its log) / not started
 
 figures: setup ## regenerate every figure from results/ only (no training); NB=01 for one notebook
 	$(PY) -m hmlib notebooks --profile $(PROFILE) $(NB_ONLY) $(ROBOTS_OPT)
+
+fidelity: setup ## Walker-v0 HM-D (paper robots) per iteration against the paper, with its ablations (figures/fidelity_*)
+	$(PY) -m hmlib fidelity --task Walker-v0 --method hm-d --robots paper --profiles cpu cpu+node_stats=body
 
 clean: ## remove caches (keeps results/, figures/, executed notebooks and checkpoints/)
 	rm -rf .pytest_cache

@@ -40,8 +40,10 @@ environments never need saving.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
+import fcntl
 import io
 import json
 import os
@@ -166,35 +168,48 @@ def _rewrite_rows(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[
     _atomic_write_bytes(path, buf.getvalue().encode())
 
 
+@contextlib.contextmanager
+def results_lock(path: Path) -> Iterable[None]:
+    """Hold an exclusive ``flock`` on ``<folder>/.<name>.lock`` while a results CSV is read and
+    rewritten or appended to: runs of several profiles of one (task, method, seed), e.g. an
+    ablation beside its base run, share the file and must not lose each other's rows."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(f".{path.name}.lock"), "a") as handle:
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
+
+
 def _append_rows(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> None:
     """Append and flush (fsync) rows; writes the header first if the file is new. A file with an
     older header (before ``robots`` / ``eval_return_stochastic``) is first rewritten with
-    ``columns``, its rows completed by :data:`LEGACY_DEFAULTS`."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    head = _header(path)
-    if head is not None and head != list(columns):
-        _rewrite_rows(path, read_rows(path), columns)
-    new = not path.exists() or path.stat().st_size == 0
-    with open(path, "a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(columns), lineterminator="\n")
-        if new:
-            w.writeheader()
-        for r in rows:
-            w.writerow({c: r[c] for c in columns})
-        f.flush()
-        os.fsync(f.fileno())
+    ``columns``, its rows completed by :data:`LEGACY_DEFAULTS`. Under :func:`results_lock`."""
+    with results_lock(path):
+        head = _header(path)
+        if head is not None and head != list(columns):
+            _rewrite_rows(path, read_rows(path), columns)
+        new = not path.exists() or path.stat().st_size == 0
+        with open(path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(columns), lineterminator="\n")
+            if new:
+                w.writeheader()
+            for r in rows:
+                w.writerow({c: r[c] for c in columns})
+            f.flush()
+            os.fsync(f.fileno())
 
 
 def _keep_rows(path: Path, profile: str, robots: str, max_iteration: int) -> None:
     """Drop the rows of this (profile, robots) with iteration > max_iteration (-1: all of them);
-    keep every other row."""
-    rows = read_rows(path)
-    if not rows:
-        return
-    kept = [r for r in rows if r["profile"] != profile or r["robots"] != robots
-            or int(r["iteration"]) <= max_iteration]
-    if len(kept) != len(rows):
-        _rewrite_rows(path, kept, RESULT_COLUMNS)
+    keep every other row (under :func:`results_lock`)."""
+    with results_lock(path):
+        rows = read_rows(path)
+        kept = [r for r in rows if r["profile"] != profile or r["robots"] != robots
+                or int(r["iteration"]) <= max_iteration]
+        if len(kept) != len(rows):
+            _rewrite_rows(path, kept, RESULT_COLUMNS)
 
 
 # ----------------------------------------------------------------------------- building blocks
@@ -704,8 +719,9 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
                  layer=layer_idx, stable_rank=repr(ranks[t]), reward=repr(rewards[t]), version=hmlib.__version__)
             for t in range(len(ranks))]
     csv_path = result_path(results_dir, "attention", task, method, seed)
-    others = [r for r in read_rows(csv_path) if r["profile"] != prof.name or r["robots"] != robots]
-    _rewrite_rows(csv_path, others + rows, ATTENTION_COLUMNS)
+    with results_lock(csv_path):
+        others = [r for r in read_rows(csv_path) if r["profile"] != prof.name or r["robots"] != robots]
+        _rewrite_rows(csv_path, others + rows, ATTENTION_COLUMNS)
     sr = np.asarray(ranks)
     extra = {"package_pos": np.stack(package)} if package else {}
     buf = io.BytesIO()

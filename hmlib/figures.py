@@ -157,6 +157,24 @@ def plot_zero_shot(table: pd.DataFrame, tasks: Sequence[str], methods: Sequence[
     return fig
 
 
+def _mark_peak_and_valley(ax: Any, run: AttentionRun, sr: np.ndarray, *, vlines: bool,
+                          ylabel: str) -> tuple[tuple[str, int, str], ...]:
+    """Mark the run's peak and valley steps on a stable-rank-vs-step axis (dot, label, optionally a
+    vertical line), then label and grid the axis. Returns the marks as (name, step, colour)."""
+    marks = (("peak", run.peak_step, "#d62728"), ("valley", run.valley_step, "#1f77b4"))
+    for name, step, c in marks:
+        if vlines:
+            ax.axvline(step, color=c, ls=":", lw=1.2)
+        ax.plot([step], [sr[step]], "o", color=c)
+        ax.annotate(f"{name} (step {step})", (step, sr[step]), textcoords="offset points", xytext=(4, 6),
+                    color=c, fontsize=8)
+    ax.set_xlabel("rollout step")
+    ax.set_ylabel(ylabel)
+    ax.ticklabel_format(axis="y", useOffset=False)
+    ax.grid(alpha=0.3)
+    return marks
+
+
 def plot_stable_rank(run: AttentionRun, title: str = ""):
     """Stable rank of the attention matrix vs rollout step (one line per layer of the CSV),
     with the npz's layer (recomputed from its matrices) bold and the peak and valley marked."""
@@ -168,15 +186,7 @@ def plot_stable_rank(run: AttentionRun, title: str = ""):
         ax.plot(g["step"], g["stable_rank"], lw=1.0, alpha=0.5, label=f"layer {layer} (results csv)")
     sr = np.atleast_1d(stable_rank(run.attention))
     ax.plot(np.arange(len(sr)), sr, color="k", lw=1.6, label="matrices in the npz")
-    for step, name, c in ((run.peak_step, "peak", "#d62728"), (run.valley_step, "valley", "#1f77b4")):
-        ax.axvline(step, color=c, ls=":", lw=1.2)
-        ax.plot([step], [sr[step]], "o", color=c)
-        ax.annotate(f"{name} (step {step})", (step, sr[step]), textcoords="offset points", xytext=(4, 6),
-                    color=c, fontsize=8)
-    ax.set_xlabel("rollout step")
-    ax.set_ylabel("stable rank  $\\|A\\|_F^2 / \\|A\\|_2^2$")
-    ax.ticklabel_format(axis="y", useOffset=False)
-    ax.grid(alpha=0.3)
+    _mark_peak_and_valley(ax, run, sr, vlines=True, ylabel="stable rank  $\\|A\\|_F^2 / \\|A\\|_2^2$")
     ax.legend(fontsize=7, frameon=False, loc="best")
     if title:
         ax.set_title(title)
@@ -239,15 +249,7 @@ def plot_attention_figure(run: AttentionRun, title: str = ""):
     ax = fig.add_subplot(gs[0, :])
     sr = np.atleast_1d(stable_rank(run.attention))
     ax.plot(np.arange(len(sr)), sr, color="k", lw=1.4)
-    marks = (("peak", run.peak_step, "#d62728"), ("valley", run.valley_step, "#1f77b4"))
-    for name, step, c in marks:
-        ax.plot([step], [sr[step]], "o", color=c)
-        ax.annotate(f"{name} (step {step})", (step, sr[step]), textcoords="offset points", xytext=(4, 6),
-                    color=c, fontsize=8)
-    ax.set_xlabel("rollout step")
-    ax.set_ylabel("stable rank")
-    ax.ticklabel_format(axis="y", useOffset=False)
-    ax.grid(alpha=0.3)
+    marks = _mark_peak_and_valley(ax, run, sr, vlines=False, ylabel="stable rank")
     try:
         scene, pos, hide = attention_positions(run)
     except (ImportError, ValueError) as exc:

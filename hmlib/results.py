@@ -512,7 +512,7 @@ def _last_fraction(values: pd.Series, iterations: pd.Series, frac: float = 0.2) 
     return float(values[iterations >= cut].mean())
 
 
-def _paper_at(p: pd.DataFrame, iteration: float) -> float:
+def paper_at(p: pd.DataFrame, iteration: float) -> float:
     """The paper's curve ``p`` (iteration, mean_return) linearly interpolated at ``iteration``
     (NaN outside its range or without a curve)."""
     if not len(p):
@@ -563,7 +563,7 @@ def final_returns_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> 
             ours_final=float(at.mean()), ours_std=_std(at), ours_last20=last20,
             ours_stoch_final=float(s_at.mean()) if len(s_at) else math.nan,
             ours_stoch_std=_std(s_at) if len(s_at) else math.nan, ours_stoch_last20=s_last20,
-            paper_at_iteration=_paper_at(p, last),
+            paper_at_iteration=paper_at(p, last),
             paper_final=float(p.loc[p["iteration"].idxmax(), "mean_return"]) if len(p) else math.nan,
             paper_last20=_last_fraction(p["mean_return"].reset_index(drop=True),
                                         p["iteration"].reset_index(drop=True)) if len(p) else math.nan,
@@ -595,7 +595,7 @@ def transfer_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> pd.Da
             iteration=last, ours_finetuned=float(f.mean()), ours_finetuned_std=_std(f),
             ours_stoch_finetuned=float(fs.mean()) if len(fs) else math.nan,
             ours_stoch_finetuned_std=_std(fs) if len(fs) else math.nan,
-            paper_at_iteration=_paper_at(p, last),
+            paper_at_iteration=paper_at(p, last),
             paper_finetuned=float(p.loc[p["iteration"].idxmax(), "mean_return"]) if len(p) else math.nan,
         ))
     return _order(pd.DataFrame(rows))

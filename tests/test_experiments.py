@@ -281,6 +281,23 @@ def test_robot_sets_are_recorded_and_kept_apart(smoke_run, tmp_path):
         ex.train("Catcher-v0", "hm-d", 0, robots="paper", **kw)
 
 
+def test_results_writers_wait_for_the_file_lock(tmp_path):
+    """An append waits while another writer (another run of the same seed's file) holds the lock."""
+    import threading
+
+    p = tmp_path / "seed0.csv"
+    row = dict(task="Walker-v0", method="hm-d", seed=0, profile="cpu", robots="paper", phase="train", iteration=0,
+               env_steps=0, body=0, split="train", eval_return="0.25", eval_return_stochastic="0.75",
+               precision="bf16", wall_s=1, version="x")
+    with ex.results_lock(p):
+        writer = threading.Thread(target=ex._append_rows, args=(p, [row], ex.RESULT_COLUMNS))
+        writer.start()
+        writer.join(timeout=0.5)
+        assert writer.is_alive() and not p.exists()       # blocked on the lock, nothing written
+    writer.join(timeout=10)
+    assert not writer.is_alive() and len(_rows(p)) == 1
+
+
 def test_old_results_file_is_upgraded_when_a_run_appends(tmp_path):
     p = tmp_path / "seed0.csv"
     p.write_text("task,method,seed,profile,phase,iteration,env_steps,body,split,eval_return,wall_s,version\n"

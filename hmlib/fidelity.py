@@ -1,0 +1,167 @@
+"""Does our run learn like the paper's, iteration for iteration? Curves of a run and its ablations
+beside the paper's curve, and the fidelity gate.
+
+``python -m hmlib fidelity [--task Walker-v0] [--method hm-d] [--robots paper] [--seeds 0]
+[--profiles cpu cpu+node_stats=body ...]`` reads the training rows of each profile (a profile with
+``--set`` overrides is an ablation of its base profile), averages them over the training bodies,
+sets them beside the paper's digitised curve (``hmlib/data/paper_curves.csv``, linearly
+interpolated between its points, which are 50 iterations apart) and writes
+``figures/fidelity_<task>_<method>.{png,svg}`` plus a markdown table
+``figures/fidelity_<task>_<method>.md``. The last line printed is one JSON object: per profile and
+seed, the mean returns (both metrics) at every evaluation, the paper's value there, and the gate.
+
+Only profiles whose iteration is the paper's (``cpu``, ``paper`` and their ablations) are compared
+per iteration; reduced profiles (``smoke``, ``quick``) are refused. The gate (issue 10): at
+iteration :data:`GATE_ITERATION`, the mean stochastic return (the paper's protocol) must reach
+:data:`GATE_FRACTION` of the paper's value; before a run gets there the gate reads "not reached".
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any, Sequence
+
+import pandas as pd
+
+from hmlib.config import REDUCED_PROFILES, base_profile_name
+from hmlib.results import load_paper_curves, paper_at, per_seed_curves, read_results, to_markdown
+
+GATE_ITERATION: int = 50
+GATE_FRACTION: float = 0.5
+METRICS: tuple[str, ...] = ("deterministic", "stochastic")
+
+
+def variant_curves(df: pd.DataFrame, profiles: Sequence[str]) -> pd.DataFrame:
+    """Mean over the training bodies per (profile, seed, iteration), both metrics.
+
+    ``df``: training rows (:func:`hmlib.results.read_results`) of one task, method and robot set.
+    Returns columns profile, seed, iteration, env_steps, deterministic, stochastic, n_bodies
+    (stochastic NaN where a row has no stochastic evaluation)."""
+    frames = []
+    train = df[(df["phase"] == "train") & (df["split"] == "train")]
+    for profile in profiles:
+        rows = train[train["profile"] == profile]
+        if rows.empty:
+            continue
+        det = per_seed_curves(rows, "deterministic")
+        sto = per_seed_curves(rows, "stochastic")[["seed", "iteration", "mean_return"]]
+        out = det.rename(columns={"mean_return": "deterministic"}).merge(
+            sto.rename(columns={"mean_return": "stochastic"}), on=["seed", "iteration"], how="left")
+        frames.append(out.assign(profile=profile))
+    cols = ["profile", "seed", "iteration", "env_steps", "deterministic", "stochastic", "n_bodies"]
+    if not frames:
+        return pd.DataFrame(columns=cols)
+    return pd.concat(frames, ignore_index=True)[cols]
+
+
+def paper_curve(task: str, method: str) -> pd.DataFrame:
+    """The paper's training curve (iteration, mean_return) of ``task`` x ``method`` (maybe empty)."""
+    p = load_paper_curves("train")
+    return p[(p["task"] == task) & (p["method"] == method)].sort_values("iteration").reset_index(drop=True)
+
+
+def fidelity_table(cv: pd.DataFrame, paper: pd.DataFrame) -> pd.DataFrame:
+    """One row per (profile, seed, iteration): our two mean returns, the paper's interpolated value
+    and stochastic / paper."""
+    t = cv.copy()
+    t["paper"] = [paper_at(paper, float(i)) for i in t["iteration"]]
+    t["stochastic / paper"] = t["stochastic"] / t["paper"]
+    return t.sort_values(["profile", "seed", "iteration"]).reset_index(drop=True)
+
+
+def gate(cv: pd.DataFrame, paper: pd.DataFrame, profile: str, seed: int) -> dict[str, Any]:
+    """The fidelity gate of one run: its mean stochastic return at :data:`GATE_ITERATION` against
+    :data:`GATE_FRACTION` x the paper's value there. ``status``: "passed", "failed" or "not reached"."""
+    run = cv[(cv["profile"] == profile) & (cv["seed"] == seed)]
+    bar = GATE_FRACTION * paper_at(paper, GATE_ITERATION)
+    at = run[run["iteration"] == GATE_ITERATION]["stochastic"]
+    last = int(run["iteration"].max()) if len(run) else None
+    if math.isnan(bar):
+        status = "no paper curve"
+    elif at.empty or at.isna().all():
+        status = "not reached"
+    else:
+        status = "passed" if float(at.iloc[0]) >= bar else "failed"
+    return {"iteration": GATE_ITERATION, "bar": None if math.isnan(bar) else round(bar, 3),
+            "value": None if at.empty else round(float(at.iloc[0]), 4), "status": status, "last_iteration": last}
+
+
+def plot_fidelity(cv: pd.DataFrame, paper: pd.DataFrame, task: str, method: str, title: str = ""):
+    """Two panels (deterministic, stochastic): one line per (profile, seed); the paper's curve
+    (stochastic, its own protocol) dashed on both, on the paper's own x-axis. Returns the Figure."""
+    from hmlib.figures import _plt
+
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharex=True)
+    runs = list(cv.groupby(["profile", "seed"], sort=True).groups) if len(cv) else []
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    x_max = float(cv["iteration"].max()) if len(cv) else 100.0
+    p = paper[paper["iteration"] <= max(x_max, 50.0)]
+    for ax, metric in zip(axes, METRICS):
+        for k, (profile, seed) in enumerate(runs):
+            r = cv[(cv["profile"] == profile) & (cv["seed"] == seed)].sort_values("iteration")
+            ax.plot(r["iteration"], r[metric], "o-", ms=3, lw=1.6, color=colors[k % len(colors)],
+                    label=f"{profile} seed {seed}")
+        if len(p):
+            ax.plot(p["iteration"], p["mean_return"], "k--", lw=1.2, alpha=0.6,
+                    label="paper (stochastic, digitised every 50 iterations)")
+        ax.set_title(f"{metric} evaluation" + (" (the paper's protocol)" if metric == "stochastic" else ""))
+        ax.set_xlabel("PPO iteration (= the paper's: 2048 env steps per body)")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("mean return over training bodies")
+    handles, labels = axes[1].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 3), frameon=False,
+               bbox_to_anchor=(0.5, -0.06))
+    fig.suptitle(title or f"{task} {method}: our runs against the paper's curve")
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    return fig
+
+
+def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
+    parser.add_argument("--task", default="Walker-v0")
+    parser.add_argument("--method", default="hm-d")
+    parser.add_argument("--robots", default="paper", help="robot set of the runs (default paper)")
+    parser.add_argument("--profiles", nargs="+", default=["cpu", "cpu+node_stats=body"],
+                        help="profiles to compare (the paper's iteration: cpu, paper and their --set ablations)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None, help="seeds (default: all found)")
+    parser.add_argument("--results-dir", default="results")
+    parser.add_argument("--figures-dir", default="figures")
+
+
+def run(args: argparse.Namespace) -> int:
+    from hmlib.config import get_profile
+    from hmlib.figures import save_figure
+
+    for name in args.profiles:
+        get_profile(name)  # unknown profile or bad override: a clear error
+        if base_profile_name(name) in REDUCED_PROFILES:
+            raise SystemExit(f"fidelity: {name!r} is a reduced profile; its iterations are not the paper's "
+                             f"(compare cpu, paper or their ablations)")
+    df = read_results(args.results_dir, "train", [args.task], [args.method], seeds=args.seeds, robots=args.robots)
+    cv = variant_curves(df, args.profiles)
+    if cv.empty:
+        raise SystemExit(f"fidelity: no training rows of {args.profiles} for {args.task} {args.method} "
+                         f"({args.robots} robots) under {args.results_dir}")
+    paper = paper_curve(args.task, args.method)
+    table = fidelity_table(cv, paper)
+    stem = f"fidelity_{args.task}_{args.method}"
+    fig = plot_fidelity(cv, paper, args.task, args.method,
+                        title=f"{args.task} {args.method} ({args.robots} robots): our runs against the paper's")
+    written = save_figure(fig, args.figures_dir, stem)
+    shown = table.drop(columns=["env_steps"])
+    Path(args.figures_dir).mkdir(parents=True, exist_ok=True)
+    (Path(args.figures_dir) / f"{stem}.md").write_text(to_markdown(shown, digits=3) + "\n")
+    print(to_markdown(shown, digits=3))
+    out: dict[str, Any] = {"task": args.task, "method": args.method, "robots": args.robots, "runs": []}
+    for (profile, seed), r in table.groupby(["profile", "seed"], sort=True):
+        out["runs"].append({
+            "profile": profile, "seed": int(seed), "iterations": [int(i) for i in r["iteration"]],
+            "deterministic": [round(float(v), 4) for v in r["deterministic"]],
+            "stochastic": [None if math.isnan(v) else round(float(v), 4) for v in r["stochastic"]],
+            "paper": [None if math.isnan(v) else round(float(v), 3) for v in r["paper"]],
+            "gate": gate(cv, paper, profile, int(seed))})
+    out["figures"] = [str(p) for p in written]
+    print(json.dumps(out))
+    return 0

@@ -1,0 +1,86 @@
+"""hmlib.fidelity: runs and ablations against the paper's curve, the gate, the command."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import pandas as pd
+import pytest
+
+from hmlib import fidelity as FD, results as R
+from hmlib.cli import main
+
+
+def _run_rows(profile: str, seed: int, values: dict[int, tuple[float, float]], bodies: int = 3) -> pd.DataFrame:
+    """Training rows: per iteration (deterministic, stochastic) means, body b offset by b - 1 (mean kept)."""
+    return pd.DataFrame([dict(task="Walker-v0", method="hm-d", seed=seed, profile=profile, robots="paper",
+                              phase="train", iteration=it, env_steps=2048 * it, body=b, split="train",
+                              eval_return=det + (b - 1), eval_return_stochastic=sto - (b - 1), precision="bf16",
+                              wall_s=0.0, version="test")
+                         for it, (det, sto) in values.items() for b in range(bodies)])
+
+
+def _write(root: Path, df: pd.DataFrame) -> None:
+    p = R.result_path(root, "train", "Walker-v0", "hm-d", int(df["seed"].iloc[0]))
+    p.parent.mkdir(parents=True, exist_ok=True)
+    df.to_csv(p, index=False)
+
+
+def test_variant_curves_average_bodies_per_profile():
+    df = pd.concat([_run_rows("cpu", 0, {0: (0.0, 0.1), 10: (0.5, 1.0)}),
+                    _run_rows("cpu+node_stats=body", 0, {0: (0.0, 0.1), 10: (0.7, 2.0)}),
+                    _run_rows("quick", 0, {0: (9.0, 9.0)})])
+    cv = FD.variant_curves(df, ["cpu", "cpu+node_stats=body"])
+    assert set(cv["profile"]) == {"cpu", "cpu+node_stats=body"}          # other profiles left out
+    r = cv[(cv["profile"] == "cpu+node_stats=body") & (cv["iteration"] == 10)].iloc[0]
+    assert (r["deterministic"], r["stochastic"], r["n_bodies"]) == pytest.approx((0.7, 2.0, 3))
+
+
+def test_table_interpolates_the_paper_between_its_points():
+    paper = FD.paper_curve("Walker-v0", "hm-d")
+    cv = FD.variant_curves(_run_rows("cpu", 0, {10: (0.2, 1.0)}), ["cpu"])
+    t = FD.fidelity_table(cv, paper)
+    p0, p50 = (float(paper.loc[paper["iteration"] == i, "mean_return"].iloc[0]) for i in (0, 50))
+    assert t["paper"].iloc[0] == pytest.approx(p0 + (p50 - p0) * 10 / 50)
+    assert t["stochastic / paper"].iloc[0] == pytest.approx(1.0 / t["paper"].iloc[0])
+
+
+@pytest.mark.parametrize("values, status", [
+    ({0: (0.0, 0.0), 30: (1.0, 2.0)}, "not reached"),
+    ({0: (0.0, 0.0), 50: (1.0, 2.0)}, "failed"),
+    ({0: (0.0, 0.0), 50: (1.0, 3.1)}, "passed"),
+])
+def test_gate(values, status):
+    paper = FD.paper_curve("Walker-v0", "hm-d")
+    g = FD.gate(FD.variant_curves(_run_rows("cpu", 0, values), ["cpu"]), paper, "cpu", 0)
+    assert g["status"] == status and g["bar"] == pytest.approx(0.5 * 6.01, abs=1e-3)
+    assert g["last_iteration"] == max(values)
+
+
+def test_command_writes_figure_and_table(tmp_path, capsys):
+    _write(tmp_path / "res", pd.concat([_run_rows("cpu", 0, {0: (0.0, 0.1), 10: (0.4, 0.9)}),
+                                        _run_rows("cpu+node_stats=body", 0, {0: (0.0, 0.1), 10: (0.6, 1.5)})]))
+    assert main(["fidelity", "--results-dir", str(tmp_path / "res"), "--figures-dir", str(tmp_path / "fig")]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert [r["profile"] for r in out["runs"]] == ["cpu", "cpu+node_stats=body"]
+    assert out["runs"][1]["stochastic"] == [0.1, 1.5] and out["runs"][0]["gate"]["status"] == "not reached"
+    for ext in ("png", "svg", "md"):
+        assert (tmp_path / "fig" / f"fidelity_Walker-v0_hm-d.{ext}").is_file()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--profiles", "quick"], "reduced profile"),
+    (["--profiles", "nope"], "unknown profile"),
+])
+def test_command_refuses_reduced_or_unknown_profiles(tmp_path, argv, message):
+    with pytest.raises((SystemExit, ValueError), match=message):
+        main(["fidelity", "--results-dir", str(tmp_path), "--figures-dir", str(tmp_path / "fig"), *argv])
+
+
+def test_command_without_rows_says_so(tmp_path):
+    with pytest.raises(SystemExit, match="no training rows"):
+        main(["fidelity", "--results-dir", str(tmp_path), "--figures-dir", str(tmp_path / "fig")])
