@@ -58,7 +58,10 @@ class PPOConfig:
     max_grad_norm: float = 0.5
     """Global gradient-norm clip over actor and critic parameters."""
     norm_adv: bool = True
-    """Normalise advantages (mean 0, std 1) over the whole pooled batch (as the original)."""
+    """Normalise advantages to mean 0, std 1 (see ``adv_norm_scope``)."""
+    adv_norm_scope: str = "batch"
+    """Over what advantages are normalised: "batch" = the whole pooled batch of every body; "body" =
+    each body's own samples (the original: each robot's worker normalises its own 2048 samples)."""
     norm_obs: bool = True
     """Running observation normalisation per feature kind (8 node features shared across cells
     and bodies, counted over non-empty cells only; each global feature on its own)."""
@@ -106,6 +109,9 @@ class PPOConfig:
             raise ValueError("PPOConfig.gamma must be in (0, 1] and gae_lambda in [0, 1]")
         if self.node_stats not in NODE_STATS:
             raise ValueError(f"PPOConfig.node_stats must be one of {', '.join(NODE_STATS)}, got {self.node_stats!r}")
+        if self.adv_norm_scope not in ADV_NORM_SCOPES:
+            raise ValueError(f"PPOConfig.adv_norm_scope must be one of {', '.join(ADV_NORM_SCOPES)}, "
+                             f"got {self.adv_norm_scope!r}")
         if self.eval_select not in ("deterministic", "stochastic"):
             raise ValueError(f"PPOConfig.eval_select must be 'deterministic' or 'stochastic', got {self.eval_select!r}")
         if self.eval_select == "stochastic" and not self.eval_stochastic:
@@ -116,6 +122,7 @@ class PPOConfig:
 
 
 NODE_STATS: tuple[str, ...] = ("kind", "cell", "body")
+ADV_NORM_SCOPES: tuple[str, ...] = ("batch", "body")
 PRECISION_CHOICES: tuple[str, ...] = ("fp32", "bf16", "auto")
 
 

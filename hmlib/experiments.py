@@ -57,7 +57,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 import hmlib
-from hmlib.config import Profile, get_profile, parse_overrides, profile_with_overrides, threads_from_env
+from hmlib.config import PPOConfig, Profile, get_profile, parse_overrides, profile_with_overrides, threads_from_env
 from hmlib.device import add_device_argument, check_device, sim_arch
 from hmlib.policies import EVAL_SEED  # noqa: F401  the evaluation envs' reset seed (Catcher offsets per episode index)
 from hmlib.precision import resolve as resolve_precision
@@ -289,9 +289,10 @@ def _check_identity(ck: dict[str, Any], expect: dict[str, Any], path: Path) -> N
             problems.append(f"{key}: checkpoint has {ck.get(key)!r}, this run wants {expect[key]!r}")
     if ck.get("config") != expect["config"]:
         a, b = _flatten(ck.get("config") or {}), _flatten(expect["config"])
-        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-        problems.append("config differs in " + ", ".join(
-            f"{k} (checkpoint {a.get(k)!r} vs {b.get(k)!r})" for k in diff[:8]))
+        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and not _added_at_default(k, a, b))
+        if diff:
+            problems.append("config differs in " + ", ".join(
+                f"{k} (checkpoint {a.get(k)!r} vs {b.get(k)!r})" for k in diff[:8]))
     if "bodies" in expect:
         have, want = ck.get("bodies"), expect["bodies"]
         if have is None or tuple(have.shape) != tuple(want.shape) or not bool((have == want).all()):
@@ -299,6 +300,20 @@ def _check_identity(ck: dict[str, Any], expect: dict[str, Any], path: Path) -> N
     if problems:
         raise ValueError(f"checkpoint {path} does not belong to this run: " + "; ".join(problems)
                          + ". Use another --checkpoint-dir or --overwrite to start over.")
+
+
+def _added_at_default(key: str, checkpoint: dict[str, Any], expected: dict[str, Any]) -> bool:
+    """A config field the checkpoint predates (absent there) that this run leaves at its dataclass
+    default: new fields are added with the default that keeps the old behaviour, so such a
+    checkpoint still belongs to the run (a run started before the field existed can resume)."""
+    if key in checkpoint or key not in expected:
+        return False
+    owner, name = (PPOConfig, key[len("ppo."):]) if key.startswith("ppo.") else (Profile, key)
+    fields = {f.name: f for f in dataclasses.fields(owner)}
+    f = fields.get(name)
+    if f is None or f.default is dataclasses.MISSING:
+        return False
+    return expected[key] == f.default
 
 
 def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:

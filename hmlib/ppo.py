@@ -286,6 +286,19 @@ def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor
     return adv, adv + values
 
 
+def normalize_advantages(adv: torch.Tensor, groups: torch.Tensor | None = None) -> torch.Tensor:
+    """(adv - mean) / (std + 1e-8) over all of ``adv`` [N], or within each group when ``groups``
+    [N] (int, e.g. the body of each sample) is given (sample std, as torch's ``std``)."""
+    if groups is None:
+        return (adv - adv.mean()) / (adv.std() + 1e-8)
+    out = torch.empty_like(adv)
+    for g in torch.unique(groups):
+        sel = groups == g
+        a = adv[sel]
+        out[sel] = (a - a.mean()) / (a.std() + 1e-8)
+    return out
+
+
 def policy_loss(new_logprob: torch.Tensor, old_logprob: torch.Tensor, advantages: torch.Tensor,
                 clip_coef: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Clipped surrogate: mean(max(-A r, -A clip(r, 1-eps, 1+eps))), r = exp(new - old).
@@ -470,7 +483,7 @@ class PPOTrainer:
         b_adv, b_ret = adv.reshape(N), ret.reshape(N)
         b_body = self.body_ids.repeat(T)                               # [N] body of each sample
         if cfg.norm_adv:
-            b_adv = (b_adv - b_adv.mean()) / (b_adv.std() + 1e-8)
+            b_adv = normalize_advantages(b_adv, b_body if cfg.adv_norm_scope == "body" else None)
         if cfg.anneal_lr and self.total_iterations:
             frac = 1.0 - self.iteration / float(self.total_iterations)
             for group in self.optimizer.param_groups:

@@ -223,6 +223,22 @@ def test_stochastic_evaluation_leaves_the_training_rows_and_others_rows_alone(sm
         ex.train("Pusher-v0", "hm-d", 0, resume=True, overrides=["lr=1e-3"], **kw)
 
 
+def test_checkpoint_predating_a_config_field_resumes_only_at_its_default(tmp_path):
+    """A field added to PPOConfig later (absent from an older checkpoint's config) matches when the
+    run leaves it at its default, and is refused when the run sets it."""
+    from hmlib.config import get_profile, profile_with_overrides
+
+    bodies = ex.robot_bodies("Walker-v0", "train", 2)
+    ident = ex._ident("train", "Walker-v0", "hm-d", 0, get_profile("smoke"), bodies, "paper")
+    old = {**ident, "config": {**ident["config"], "ppo": dict(ident["config"]["ppo"])}}
+    del old["config"]["ppo"]["target_kl"]                           # as if saved before target_kl existed
+    ex._check_identity(old, ident, tmp_path / "latest.pt")          # default (None): the same run
+    set_kl = profile_with_overrides(get_profile("smoke"), {"target_kl": 0.02})
+    want = {**ex._ident("train", "Walker-v0", "hm-d", 0, set_kl, bodies, "paper"), "profile": ident["profile"]}
+    with pytest.raises(ValueError, match=r"ppo.target_kl \(checkpoint None vs 0.02\)"):
+        ex._check_identity(old, want, tmp_path / "latest.pt")
+
+
 def test_stochastic_evaluation_is_repeatable_and_seeded_apart():
     import torch
 

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from hmlib.config import PROFILES, PPOConfig, get_profile, parse_overrides, profile_with_overrides, threads_from_env
-from hmlib.ppo import ObsNormalizer, RewardScaler, RunningMeanStd, compute_gae, policy_loss, value_loss
+from hmlib.ppo import (ObsNormalizer, RewardScaler, RunningMeanStd, compute_gae, normalize_advantages, policy_loss,
+                       value_loss)
 
 
 # ----------------------------------------------------------------------------- GAE
@@ -74,6 +75,21 @@ def test_policy_loss_inside_clip_is_plain_surrogate_and_has_gradient():
     assert clipfrac.item() == 0.0
     loss.backward()
     assert torch.all(new.grad != 0)
+
+
+def test_advantages_normalised_over_the_batch_or_per_body():
+    adv = torch.tensor([1.0, 3.0, 10.0, 30.0, 20.0])
+    body = torch.tensor([0, 0, 1, 1, 1])
+    whole = normalize_advantages(adv)
+    assert torch.equal(whole, (adv - adv.mean()) / (adv.std() + 1e-8))
+    per = normalize_advantages(adv, body)
+    for b in (0, 1):
+        a = per[body == b]
+        assert abs(float(a.mean())) < 1e-6 and float(a.std()) == pytest.approx(1.0, abs=1e-6)
+    assert torch.allclose(per[:2], torch.tensor([-1.0, 1.0]) / 2 ** 0.5, atol=1e-6)
+    assert PPOConfig().adv_norm_scope == "batch"
+    with pytest.raises(ValueError, match="adv_norm_scope"):
+        PPOConfig(adv_norm_scope="robot")
 
 
 def test_value_loss_clipped_and_plain():
