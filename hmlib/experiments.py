@@ -61,7 +61,8 @@ from hmlib.config import PPOConfig, Profile, get_profile, parse_overrides, profi
 from hmlib.device import add_device_argument, check_device, sim_arch
 from hmlib.policies import EVAL_SEED  # noqa: F401  the evaluation envs' reset seed (Catcher offsets per episode index)
 from hmlib.precision import resolve as resolve_precision
-from hmlib.results import ATTENTION_COLUMNS, RESULT_COLUMNS, policy_path, result_path  # noqa: F401 (the layout)
+from hmlib.results import ATTENTION_COLUMNS, RESULT_COLUMNS, STATS_COLUMNS, policy_path, result_path  # noqa: F401
+from hmlib.results import stats_path
 from hmlib.results import stable_rank  # noqa: F401  (re-exported: sr(A) = ||A||_F^2 / ||A||_2^2)
 from hmlib.robots import ROBOT_SETS, resolve_robots
 
@@ -201,7 +202,8 @@ def _append_rows(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[s
             os.fsync(f.fileno())
 
 
-def _keep_rows(path: Path, profile: str, robots: str, max_iteration: int) -> None:
+def _keep_rows(path: Path, profile: str, robots: str, max_iteration: int,
+               columns: Sequence[str] = RESULT_COLUMNS) -> None:
     """Drop the rows of this (profile, robots) with iteration > max_iteration (-1: all of them);
     keep every other row (under :func:`results_lock`)."""
     with results_lock(path):
@@ -209,7 +211,7 @@ def _keep_rows(path: Path, profile: str, robots: str, max_iteration: int) -> Non
         kept = [r for r in rows if r["profile"] != profile or r["robots"] != robots
                 or int(r["iteration"]) <= max_iteration]
         if len(kept) != len(rows):
-            _rewrite_rows(path, kept, RESULT_COLUMNS)
+            _rewrite_rows(path, kept, columns)
 
 
 # ----------------------------------------------------------------------------- building blocks
@@ -352,6 +354,18 @@ class _Stage:
     status: Path
     iterations: int
     seed_code: int         # separates env-reset seeds of train and fine-tune
+    stats_path: Path       # per-iteration PPO diagnostics (STATS_COLUMNS)
+
+
+def _stats_row(st: Any, ident: dict[str, Any], profile: Profile, stage: _Stage, seed: int) -> dict[str, Any]:
+    """One :data:`STATS_COLUMNS` row from a trainer's ``IterationStats``."""
+    return dict(task=ident["task"], method=ident["method"], seed=seed, profile=profile.name, robots=ident["robots"],
+                phase=stage.phase, iteration=st.iteration, env_steps=st.env_steps, pg_loss=repr(st.pg_loss),
+                v_loss=repr(st.v_loss), approx_kl=repr(st.approx_kl), clipfrac=repr(st.clipfrac),
+                explained_variance=repr(st.explained_variance), grad_norm=repr(st.grad_norm),
+                mean_raw_reward=repr(st.mean_raw_reward), episodes_done=st.episodes_done,
+                rollout_s=round(st.rollout_s, 3), update_s=round(st.update_s, 3), precision=ident["precision"],
+                version=hmlib.__version__)
 
 
 def _ppo_loop(stage: _Stage, trainer: Any, evaluator: Any, ident: dict[str, Any], profile: Profile,
@@ -375,6 +389,8 @@ def _ppo_loop(stage: _Stage, trainer: Any, evaluator: Any, ident: dict[str, Any]
     def wall() -> float:
         return wall0 + time.perf_counter() - t_start
 
+    pending: list[dict[str, Any]] = []  # diagnostics rows since the last boundary (written with its checkpoint)
+
     def boundary(it: int) -> None:
         nonlocal best_mean
         returns = evaluator.evaluate(trainer.model, trainer.obs_norm, device)  # [NB, episodes]
@@ -391,6 +407,9 @@ def _ppo_loop(stage: _Stage, trainer: Any, evaluator: Any, ident: dict[str, Any]
                      precision=ident["precision"], wall_s=w, version=hmlib.__version__)
                 for b in range(len(per_body))]
         _append_rows(stage.csv_path, rows, RESULT_COLUMNS)
+        if pending:
+            _append_rows(stage.stats_path, pending, STATS_COLUMNS)
+            pending.clear()
         mean = float((stoch if profile.ppo.eval_select == "stochastic" else per_body).mean())
         is_best = mean > best_mean
         best_mean = max(best_mean, mean)
@@ -419,7 +438,7 @@ def _ppo_loop(stage: _Stage, trainer: Any, evaluator: Any, ident: dict[str, Any]
         elif start < stage.iterations:
             trainer.reset_envs(_derived_seed(seed, stage.seed_code, start))
         while trainer.iteration < stage.iterations:
-            trainer.iterate()
+            pending.append(_stats_row(trainer.iterate(), ident, profile, stage, seed))
             bar.update(1)
             it = trainer.iteration
             if it % profile.eval_interval == 0 or it == stage.iterations:
@@ -440,9 +459,11 @@ def _prepare_stage(stage: _Stage, ident: dict[str, Any], profile: Profile, resum
                              "--resume to continue it or --overwrite to start over")
         state = load_checkpoint(stage.latest)
         _check_identity(state, ident, stage.latest)
-        _keep_rows(stage.csv_path, profile.name, ident["robots"], int(state["iteration"]))
+        for path, columns in ((stage.csv_path, RESULT_COLUMNS), (stage.stats_path, STATS_COLUMNS)):
+            _keep_rows(path, profile.name, ident["robots"], int(state["iteration"]), columns)
         return state
-    _keep_rows(stage.csv_path, profile.name, ident["robots"], -1)
+    for path, columns in ((stage.csv_path, RESULT_COLUMNS), (stage.stats_path, STATS_COLUMNS)):
+        _keep_rows(path, profile.name, ident["robots"], -1, columns)
     return None
 
 
@@ -481,7 +502,8 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
     n_threads = _setup_threads(threads, prof)
     ck = checkpoint_path(checkpoint_dir, prof.name, task, method, seed, robots)
     stage = _Stage("train", "train", "train", result_path(results_dir, "train", task, method, seed),
-                   ck / "latest.pt", ck / "best.pt", ck / "train.json", prof.iterations, 1)
+                   ck / "latest.pt", ck / "best.pt", ck / "train.json", prof.iterations, 1,
+                   stats_path(results_dir, "train", task, method, seed))
     st = read_status(stage.status)
     if resume and st and st.get("complete") and stage.latest.exists():
         _check_identity(load_checkpoint(stage.latest), _ident("train", task, method, seed, prof,
@@ -542,7 +564,7 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     ck = checkpoint_path(checkpoint_dir, prof.name, task, method, seed, robots)
     stage = _Stage("finetune", "finetune", "unseen", result_path(results_dir, "transfer", task, method, seed),
                    ck / "finetune_latest.pt", ck / "finetune_best.pt", ck / "finetune.json",
-                   prof.finetune_iterations, 2)
+                   prof.finetune_iterations, 2, stats_path(results_dir, "transfer", task, method, seed))
     train_status = read_status(ck / "train.json")
     src = ck / f"{source}.pt"
     if not src.exists() or not (train_status or {}).get("complete"):

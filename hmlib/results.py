@@ -57,6 +57,13 @@ OPTIONAL_COLUMNS: dict[str, Any] = {"robots": "hmlib", "eval_return_stochastic":
 REQUIRED_COLUMNS: tuple[str, ...] = tuple(c for c in RESULT_COLUMNS if c not in OPTIONAL_COLUMNS)
 #: notebook ``metric`` -> results column
 METRICS: dict[str, str] = {"stochastic": "eval_return_stochastic", "deterministic": "eval_return"}
+#: columns of a per-iteration PPO diagnostics CSV (``<results>/stats/<train|transfer>/<task>/<method>/seed<S>.csv``):
+#: means over the update's minibatches, the rollout's mean raw reward, episodes ended, seconds
+STATS_COLUMNS: tuple[str, ...] = (
+    "task", "method", "seed", "profile", "robots", "phase", "iteration", "env_steps", "pg_loss", "v_loss",
+    "approx_kl", "clipfrac", "explained_variance", "grad_norm", "mean_raw_reward", "episodes_done",
+    "rollout_s", "update_s", "precision", "version",
+)
 #: columns of an attention CSV as written; ``robots`` is optional when reading (older files lack it)
 ATTENTION_COLUMNS: tuple[str, ...] = (
     "task", "method", "seed", "profile", "robots", "body", "step", "layer", "stable_rank", "reward", "version",
@@ -259,6 +266,30 @@ def policy_path(results_dir: str | Path, profile: str, task: str, method: str, s
     rows of several profiles and robot sets): one file holds one policy."""
     return Path(results_dir) / "policies" / str(profile) / resolve_robots(task, robots) / task / method / \
         f"seed{int(seed)}{'-finetune' if finetune else ''}.pt"
+
+
+def stats_path(results_dir: str | Path, kind: str, task: str, method: str, seed: int) -> Path:
+    """``<results_dir>/stats/<kind>/<task>/<method>/seed<seed>.csv``: the per-iteration PPO
+    diagnostics (:data:`STATS_COLUMNS`) of a train or transfer run, beside its evaluation rows."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown results kind {kind!r}; known: {', '.join(KINDS)}")
+    return result_path(Path(results_dir) / "stats", kind, task, method, seed)
+
+
+def read_stats(results_dir: str | Path, kind: str, task: str, method: str, seed: int) -> pd.DataFrame:
+    """The per-iteration diagnostics of one run's seed file (every profile and robot set in it;
+    empty with :data:`STATS_COLUMNS` when the run wrote none). ValueError names a corrupt file."""
+    path = stats_path(results_dir, kind, task, method, seed)
+    if not path.is_file() or path.stat().st_size == 0:
+        return pd.DataFrame(columns=list(STATS_COLUMNS))
+    try:
+        df = pd.read_csv(path)
+    except Exception as exc:  # noqa: BLE001
+        raise ValueError(f"{path}: cannot be read as CSV ({exc})") from exc
+    missing = [c for c in STATS_COLUMNS if c not in df.columns]
+    if missing:
+        raise ValueError(f"{path}: not a diagnostics file (missing columns {', '.join(missing)})")
+    return df
 
 
 def found_seeds(results_dir: str | Path, kind: str, task: str, method: str) -> list[int]:

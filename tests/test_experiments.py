@@ -137,6 +137,24 @@ def test_smoke_train_rows(smoke_run):
     assert state["robots"] == "paper"
 
 
+def test_smoke_runs_log_ppo_diagnostics_per_iteration(smoke_run):
+    tmp, _, _, _ = smoke_run
+    for kind, phase, n in (("train", "train", SMOKE.iterations), ("transfer", "finetune", SMOKE.finetune_iterations)):
+        path = tmp / "results" / "stats" / kind / "Pusher-v0" / "hm-d" / "seed0.csv"
+        assert path == ex.stats_path(tmp / "results", kind, "Pusher-v0", "hm-d", 0)
+        rows = _rows(path)
+        assert tuple(rows[0].keys()) == ex.STATS_COLUMNS
+        assert [int(r["iteration"]) for r in rows] == list(range(1, n + 1)) and {r["phase"] for r in rows} == {phase}
+        for r in rows:
+            vals = [float(r[c]) for c in ("pg_loss", "v_loss", "approx_kl", "clipfrac", "grad_norm", "mean_raw_reward")]
+            assert np.isfinite(vals).all() and 0 <= float(r["clipfrac"]) <= 1 and float(r["grad_norm"]) > 0
+            assert float(r["rollout_s"]) > 0 and float(r["update_s"]) > 0
+    from hmlib.results import read_stats
+
+    df = read_stats(tmp / "results", "train", "Pusher-v0", "hm-d", 0)
+    assert len(df) == SMOKE.iterations and df["approx_kl"].dtype.kind == "f"
+
+
 def test_smoke_transfer_rows(smoke_run):
     _, _, transfer_csv, _ = smoke_run
     rows = _rows(transfer_csv)
@@ -314,6 +332,19 @@ def test_results_writers_wait_for_the_file_lock(tmp_path):
     assert not writer.is_alive() and len(_rows(p)) == 1
 
 
+def test_read_stats_absent_empty_and_corrupt(tmp_path):
+    from hmlib.results import read_stats
+
+    assert read_stats(tmp_path, "train", "Walker-v0", "hm-d", 0).empty
+    p = ex.stats_path(tmp_path, "train", "Walker-v0", "hm-d", 0)
+    p.parent.mkdir(parents=True)
+    p.write_text("task,method\nWalker-v0,hm-d\n")
+    with pytest.raises(ValueError, match="not a diagnostics file"):
+        read_stats(tmp_path, "train", "Walker-v0", "hm-d", 0)
+    with pytest.raises(ValueError, match="unknown results kind"):
+        ex.stats_path(tmp_path, "attention", "Walker-v0", "hm-d", 0)
+
+
 def test_old_results_file_is_upgraded_when_a_run_appends(tmp_path):
     p = tmp_path / "seed0.csv"
     p.write_text("task,method,seed,profile,phase,iteration,env_steps,body,split,eval_return,wall_s,version\n"
@@ -401,6 +432,10 @@ def test_killed_run_resumes_to_identical_rows(tmp_path):
                                                                           "amorpheus" / "seed0.csv")]
     assert len(ref) == (iters // SMOKE.eval_interval + 1) * SMOKE.n_train_bodies
     assert strip == ref
+    timing = ("rollout_s", "update_s")                               # the diagnostics too, but for seconds
+    stats = [ex.stats_path(d / "results", "train", "Walker-v0", "amorpheus", 0) for d in (a, b)]
+    got, want = ([{k: v for k, v in r.items() if k not in timing} for r in _rows(p)] for p in stats)
+    assert [int(r["iteration"]) for r in got] == list(range(1, iters + 1)) and got == want
 
 
 # ----------------------------------------------------------------------------- sweep
