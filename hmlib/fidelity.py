@@ -8,7 +8,8 @@ sets them beside the paper's digitised curve (``hmlib/data/paper_curves.csv``, l
 interpolated between its points, which are 50 iterations apart) and writes
 ``figures/fidelity_<task>_<method>.{png,svg}`` plus a markdown table
 ``figures/fidelity_<task>_<method>.md``. The last line printed is one JSON object: per profile and
-seed, the mean returns (both metrics) at every evaluation, the paper's value there, and the gate.
+seed, the mean returns (both metrics) at every evaluation, the paper's value there, the gate, and
+the PPO diagnostics of the iterations before each evaluation (``results/stats/``, when the run wrote them).
 
 Only profiles whose iteration is the paper's (``cpu``, ``paper`` and their ablations) are compared
 per iteration; reduced profiles (``smoke``, ``quick``) are refused. The gate (issue 10): at
@@ -26,7 +27,7 @@ from typing import Any, Sequence
 import pandas as pd
 
 from hmlib.config import REDUCED_PROFILES, base_profile_name
-from hmlib.results import load_paper_curves, paper_at, per_seed_curves, read_results, to_markdown
+from hmlib.results import load_paper_curves, paper_at, per_seed_curves, read_results, read_stats, to_markdown
 
 GATE_ITERATION: int = 50
 GATE_FRACTION: float = 0.5
@@ -69,6 +70,25 @@ def fidelity_table(cv: pd.DataFrame, paper: pd.DataFrame) -> pd.DataFrame:
     t["paper"] = [paper_at(paper, float(i)) for i in t["iteration"]]
     t["stochastic / paper"] = t["stochastic"] / t["paper"]
     return t.sort_values(["profile", "seed", "iteration"]).reset_index(drop=True)
+
+
+DIAGNOSTICS: tuple[str, ...] = ("approx_kl", "clipfrac", "explained_variance", "grad_norm", "mean_raw_reward")
+
+
+def diagnostics_by_block(stats: pd.DataFrame, profiles: Sequence[str], robots: str,
+                         eval_interval: int = 10) -> pd.DataFrame:
+    """Means of the per-iteration PPO diagnostics (:data:`DIAGNOSTICS`) over each block of
+    iterations that ends at an evaluation: the row of evaluation ``i`` averages iterations
+    ``i - eval_interval + 1 .. i``. ``stats``: :func:`hmlib.results.read_stats` rows (any seeds).
+    Columns: profile, seed, iteration, the diagnostics, n_iterations."""
+    cols = ["profile", "seed", "iteration", *DIAGNOSTICS, "n_iterations"]
+    s = stats[(stats["profile"].isin(list(profiles))) & (stats["robots"] == robots) & (stats["phase"] == "train")]
+    if s.empty:
+        return pd.DataFrame(columns=cols)
+    s = s.assign(iteration=((s["iteration"] + eval_interval - 1) // eval_interval) * eval_interval)
+    out = s.groupby(["profile", "seed", "iteration"])[list(DIAGNOSTICS)].mean()
+    out["n_iterations"] = s.groupby(["profile", "seed", "iteration"]).size()
+    return out.reset_index()[cols]
 
 
 def gate(cv: pd.DataFrame, paper: pd.DataFrame, profile: str, seed: int) -> dict[str, Any]:
@@ -151,9 +171,17 @@ def run(args: argparse.Namespace) -> int:
                         title=f"{args.task} {args.method} ({args.robots} robots): our runs against the paper's")
     written = save_figure(fig, args.figures_dir, stem)
     shown = table.drop(columns=["env_steps"])
+    seeds = sorted(int(x) for x in set(cv["seed"]))
+    stats = pd.concat([read_stats(args.results_dir, "train", args.task, args.method, sd) for sd in seeds],
+                      ignore_index=True)
+    diag = diagnostics_by_block(stats, args.profiles, args.robots, get_profile(args.profiles[0]).eval_interval)
+    text = to_markdown(shown, digits=3)
+    if len(diag):
+        text += ("\n\nPPO diagnostics, means over the iterations since the previous evaluation "
+                 "(results/stats/):\n\n" + to_markdown(diag, digits=4))
     Path(args.figures_dir).mkdir(parents=True, exist_ok=True)
-    (Path(args.figures_dir) / f"{stem}.md").write_text(to_markdown(shown, digits=3) + "\n")
-    print(to_markdown(shown, digits=3))
+    (Path(args.figures_dir) / f"{stem}.md").write_text(text + "\n")
+    print(text)
     out: dict[str, Any] = {"task": args.task, "method": args.method, "robots": args.robots, "runs": []}
     for (profile, seed), r in table.groupby(["profile", "seed"], sort=True):
         out["runs"].append({
@@ -161,7 +189,9 @@ def run(args: argparse.Namespace) -> int:
             "deterministic": [round(float(v), 4) for v in r["deterministic"]],
             "stochastic": [None if math.isnan(v) else round(float(v), 4) for v in r["stochastic"]],
             "paper": [None if math.isnan(v) else round(float(v), 3) for v in r["paper"]],
-            "gate": gate(cv, paper, profile, int(seed))})
+            "gate": gate(cv, paper, profile, int(seed)),
+            "diagnostics": diag[(diag["profile"] == profile) & (diag["seed"] == seed)]
+            .drop(columns=["profile", "seed"]).round(5).to_dict(orient="list")})
     out["figures"] = [str(p) for p in written]
     print(json.dumps(out))
     return 0

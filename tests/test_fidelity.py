@@ -64,12 +64,30 @@ def test_gate(values, status):
 def test_command_writes_figure_and_table(tmp_path, capsys):
     _write(tmp_path / "res", pd.concat([_run_rows("cpu", 0, {0: (0.0, 0.1), 10: (0.4, 0.9)}),
                                         _run_rows("cpu+node_stats=body", 0, {0: (0.0, 0.1), 10: (0.6, 1.5)})]))
+    stats = R.stats_path(tmp_path / "res", "train", "Walker-v0", "hm-d", 0)
+    stats.parent.mkdir(parents=True)
+    pd.DataFrame([dict(task="Walker-v0", method="hm-d", seed=0, profile="cpu", robots="paper", phase="train",
+                       iteration=it, env_steps=0, pg_loss=0.0, v_loss=1.0, approx_kl=0.002, clipfrac=0.1,
+                       explained_variance=0.5, grad_norm=1.0, mean_raw_reward=0.01, episodes_done=0, rollout_s=1.0,
+                       update_s=2.0, precision="bf16", version="t") for it in range(1, 11)]).to_csv(stats, index=False)
     assert main(["fidelity", "--results-dir", str(tmp_path / "res"), "--figures-dir", str(tmp_path / "fig")]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["runs"][0]["diagnostics"]["approx_kl"] == [0.002] and out["runs"][1]["diagnostics"]["iteration"] == []
     assert [r["profile"] for r in out["runs"]] == ["cpu", "cpu+node_stats=body"]
     assert out["runs"][1]["stochastic"] == [0.1, 1.5] and out["runs"][0]["gate"]["status"] == "not reached"
     for ext in ("png", "svg", "md"):
         assert (tmp_path / "fig" / f"fidelity_Walker-v0_hm-d.{ext}").is_file()
+
+
+def test_diagnostics_are_averaged_per_evaluation_block(tmp_path):
+    rows = [dict(task="Walker-v0", method="hm-d", seed=0, profile="cpu", robots="paper", phase="train",
+                 iteration=it, env_steps=2048 * it, pg_loss=0.0, v_loss=1.0, approx_kl=0.001 * it, clipfrac=0.1,
+                 explained_variance=0.5, grad_norm=1.0, mean_raw_reward=0.01, episodes_done=0, rollout_s=1.0,
+                 update_s=2.0, precision="bf16", version="t") for it in range(1, 21)]
+    d = FD.diagnostics_by_block(pd.DataFrame(rows), ["cpu"], "paper", eval_interval=10)
+    assert list(d["iteration"]) == [10, 20] and list(d["n_iterations"]) == [10, 10]
+    assert d["approx_kl"].tolist() == pytest.approx([0.0055, 0.0155])
+    assert FD.diagnostics_by_block(pd.DataFrame(rows), ["cpu"], "hmlib").empty      # another robot set
 
 
 @pytest.mark.parametrize("argv, message", [
