@@ -261,7 +261,7 @@ def ppo_fields() -> dict[str, str]:
     return {f.name: str(f.type) for f in dataclasses.fields(PPOConfig)}
 
 
-def _parse_value(name: str, annotation: str, text: str) -> Any:
+def _parse_value(name: str, annotation: str, text: str, owner: str = "PPOConfig") -> Any:
     kinds = [k.strip() for k in annotation.split("|")]
     if "None" in kinds and text.strip().lower() == "none":
         return None
@@ -284,24 +284,57 @@ def _parse_value(name: str, annotation: str, text: str) -> Any:
                 raise ValueError
             return t
     except ValueError:
-        raise ValueError(f"PPOConfig.{name} takes a {annotation} value, got {text!r}") from None
-    raise ValueError(f"PPOConfig.{name} ({annotation}) cannot be set from the command line")
+        raise ValueError(f"{owner}.{name} takes a {annotation} value, got {text!r}") from None
+    raise ValueError(f"{owner}.{name} ({annotation}) cannot be set from the command line")
+
+
+#: Profile fields that ``--set`` may change besides PPOConfig's (the body counts, e.g. the
+#: original's 12 training robots: ``n_train_bodies=12``)
+PROFILE_OVERRIDES: dict[str, str] = {"n_train_bodies": "int", "n_unseen_bodies": "int"}
+#: ``--set model.<option>=<value>``: an option of the method's network (``hmlib.models.build``
+#: checks the name), e.g. ``model.pos_std=1.0`` (the original's position-embedding scale)
+MODEL_PREFIX = "model."
+
+
+def _parse_model_value(key: str, text: str) -> Any:
+    t = text.strip()
+    low = t.lower()
+    if low == "none":
+        return None
+    if low in ("true", "false"):
+        return low == "true"
+    for kind in (int, float):
+        try:
+            return kind(t)
+        except ValueError:
+            pass
+    if not t or OVERRIDE_SEP in t or "=" in t or "/" in t:
+        raise ValueError(f"model option {key!r} takes a number, true/false, None or a plain word, got {text!r}")
+    return t
 
 
 def parse_overrides(items: Sequence[str] | None) -> dict[str, Any]:
     """``["node_stats=body", "lr=3e-4"]`` -> ``{"node_stats": "body", "lr": 0.0003}``, each value
     parsed by the PPOConfig field's type (bool: true/false; ``float | None``: a number or None).
+    Also :data:`PROFILE_OVERRIDES` (``n_train_bodies=12``) and model options
+    (``model.pos_std=1.0`` -> key ``"model.pos_std"``: number, bool, None or word).
     ValueError on a malformed item, an unknown field (the message lists the fields) or a bad value."""
-    fields = ppo_fields()
+    fields = {**ppo_fields(), **PROFILE_OVERRIDES}
     out: dict[str, Any] = {}
     for item in items or ():
         if not isinstance(item, str) or "=" not in item:
             raise ValueError(f"override {item!r} must read field=value (e.g. node_stats=body)")
         key, value = item.split("=", 1)
         key = key.strip()
+        if key.startswith(MODEL_PREFIX) and len(key) > len(MODEL_PREFIX):
+            out[key] = _parse_model_value(key, value)
+            continue
         if key not in fields:
-            raise ValueError(f"unknown PPOConfig field {key!r} in override {item!r}; fields: {', '.join(fields)}")
-        out[key] = _parse_value(key, fields[key], value)
+            raise ValueError(f"unknown PPOConfig field {key!r} in override {item!r}; fields: {', '.join(fields)} "
+                             f"(or {MODEL_PREFIX}<option> for the network)")
+        out[key] = _parse_value(key, fields[key], value, "Profile" if key in PROFILE_OVERRIDES else "PPOConfig")
+        if key in PROFILE_OVERRIDES and out[key] < 1:
+            raise ValueError(f"Profile.{key} must be >= 1, got {out[key]}")
     return out
 
 
@@ -309,23 +342,39 @@ def _fmt(value: Any) -> str:
     return "None" if value is None else str(value)
 
 
+def _base_value(base: Profile, key: str) -> Any:
+    if key.startswith(MODEL_PREFIX):
+        return base.model_overrides.get(key[len(MODEL_PREFIX):], _UNSET)
+    return getattr(base, key) if key in PROFILE_OVERRIDES else getattr(base.ppo, key)
+
+
+_UNSET = object()
+
+
 def profile_with_overrides(profile: str | Profile, overrides: dict[str, Any] | None) -> Profile:
-    """``profile`` with PPOConfig fields replaced by ``overrides`` (already parsed values; see
-    :func:`parse_overrides`), named ``<base>+<field>=<value>...`` (fields sorted) so its rows and
-    checkpoints are kept apart. Overrides equal to the base's values are dropped (no suffix for them);
-    no overrides: the profile itself. The PPOConfig's own checks apply (ValueError)."""
+    """``profile`` with PPOConfig fields (and :data:`PROFILE_OVERRIDES`, ``model.<option>``)
+    replaced by ``overrides`` (already parsed values; see :func:`parse_overrides`), named
+    ``<base>+<field>=<value>...`` (fields sorted) so its rows and checkpoints are kept apart.
+    Overrides equal to the base's values are dropped (no suffix for them); no overrides: the profile
+    itself. The PPOConfig's own checks apply (ValueError)."""
     prof = get_profile(profile) if isinstance(profile, str) else profile
     base = PROFILES[base_profile_name(prof.name)]
-    merged = {k: getattr(prof.ppo, k) for k in ppo_fields() if getattr(prof.ppo, k) != getattr(base.ppo, k)}
     fields = ppo_fields()
+    current = {**{k: getattr(prof.ppo, k) for k in fields}, **{k: getattr(prof, k) for k in PROFILE_OVERRIDES},
+               **{MODEL_PREFIX + k: v for k, v in prof.model_overrides.items()}}
+    merged = {k: v for k, v in current.items() if v != _base_value(base, k)}
     for k, v in (overrides or {}).items():
-        if k not in fields:
+        if k not in fields and k not in PROFILE_OVERRIDES and not k.startswith(MODEL_PREFIX):
             raise ValueError(f"unknown PPOConfig field {k!r}; fields: {', '.join(fields)}")
         merged[k] = v
-    merged = {k: v for k, v in merged.items() if v != getattr(base.ppo, k)}
-    ppo = dataclasses.replace(base.ppo, **merged)
+    merged = {k: v for k, v in merged.items() if v != _base_value(base, k)}
+    ppo = dataclasses.replace(base.ppo, **{k: v for k, v in merged.items() if k in fields})
+    model = {**base.model_overrides,
+             **{k[len(MODEL_PREFIX):]: v for k, v in merged.items() if k.startswith(MODEL_PREFIX)}}
+    counts = {k: v for k, v in merged.items() if k in PROFILE_OVERRIDES}
     name = OVERRIDE_SEP.join([base.name] + [f"{k}={_fmt(merged[k])}" for k in sorted(merged)])
-    return dataclasses.replace(prof, name=name, ppo=ppo)
+    counts = {**{k: getattr(base, k) for k in PROFILE_OVERRIDES}, **counts}
+    return dataclasses.replace(prof, name=name, ppo=ppo, model_overrides=model, **counts)
 
 
 def threads_from_env(default: int = 2) -> int:

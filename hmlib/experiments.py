@@ -829,7 +829,9 @@ def add_run_arguments(parser: argparse.ArgumentParser, set_note: str = "transfer
                         help="robot set: paper (the paper's robots: Walker-v0, Pusher-v0, Carrier-v0) or hmlib "
                              "(generated, every task); default: paper where the task has it, else hmlib")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
-                        help="override a PPOConfig field (repeatable, e.g. --set node_stats=body --set lr=3e-4); "
+                        help="override a PPOConfig field, n_train_bodies / n_unseen_bodies, or a network option "
+                             "model.<option> (repeatable, e.g. --set node_stats=body --set lr=3e-4 --set "
+                             "n_train_bodies=12 --set model.pos_std=1.0); "
                              "the profile name then carries it (cpu+lr=0.0003+node_stats=body) in rows and "
                              f"checkpoint paths; {set_note}")
     parser.add_argument("--results-dir", default="results", help="results root (default results/)")

@@ -289,6 +289,29 @@ def test_ppo_overrides_parse_by_type_and_name_the_profile():
         get_profile("cpu+eval_select=stochastic+eval_stochastic=False")
 
 
+def test_overrides_reach_the_body_counts_and_the_network():
+    o = parse_overrides(["n_train_bodies=12", "model.pos_std=1.0", "model.per_head_messages=true"])
+    assert o == {"n_train_bodies": 12, "model.pos_std": 1.0, "model.per_head_messages": True}
+    p = profile_with_overrides("cpu", o)
+    assert p.name == "cpu+model.per_head_messages=True+model.pos_std=1.0+n_train_bodies=12"
+    assert (p.n_train_bodies, p.n_unseen_bodies, p.model_overrides) == (12, 10, {"pos_std": 1.0,
+                                                                               "per_head_messages": True})
+    assert p.ppo == get_profile("cpu").ppo and get_profile(p.name) == p
+    assert profile_with_overrides("cpu", {"n_train_bodies": 15}).name == "cpu"          # the base's own value
+    q = profile_with_overrides("cpu+n_train_bodies=12", {"lr": 3e-4})                   # overrides accumulate
+    assert q.name == "cpu+lr=0.0003+n_train_bodies=12" and q.n_train_bodies == 12
+    with pytest.raises(ValueError, match="n_train_bodies must be >= 1"):
+        parse_overrides(["n_train_bodies=0"])
+    with pytest.raises(ValueError, match="Profile.n_train_bodies takes a int"):
+        parse_overrides(["n_train_bodies=many"])
+    with pytest.raises(ValueError, match="model option 'model.x'"):
+        parse_overrides(["model.x=a/b"])
+    from hmlib.models import build
+
+    with pytest.raises(ValueError, match=r"unknown option\(s\) \['bogus'\] for hm-d"):
+        build("hm-d", 2, **get_profile("cpu+model.bogus=1").model_overrides)
+
+
 def _body_case(seed: int = 3):
     """3 envs of 2 bodies (env 2 runs body 0 again), different offsets per body and cell."""
     rng = np.random.default_rng(seed)
