@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("hmlib.policies", "evaluate an exported policy on its own or any bodies (table, CSV, GIFs)"),
     "gallery": ("hmlib.gallery", "GIFs of every exported policy (figures/gallery/)"),
     "fidelity": ("hmlib.fidelity", "our curves (and ablations) against the paper's, per iteration; the fidelity gate"),
+    "relabel": ("hmlib.relabel", "rename a profile in results and checkpoints after its settings changed (checked)"),
     "robots": ("hmlib.robots", "sample, screen and select the robot sets"),
     "params": ("hmlib.bench.model", "parameter counts of every method"),
     "notebooks": ("hmlib.notebooks", "execute the notebooks with papermill"),

@@ -1,0 +1,226 @@
+"""Give runs the profile name that means their configuration, after a profile's settings change.
+
+``python -m hmlib relabel --from cpu --to cpu+node_stats=kind [--dry-run]``
+
+When a base profile's setting changes in :mod:`hmlib.config` (say ``cpu``'s observation statistics
+go from ``kind`` to ``body``), the rows and checkpoints made under the old name describe another
+configuration than the name now means. ``relabel`` renames such a profile everywhere a run wrote it:
+
+- the ``profile`` column of ``<results>/{train,transfer,attention}/**/seed<S>.csv`` and of the
+  diagnostics ``<results>/stats/**/seed<S>.csv`` (rows of other profiles untouched);
+- the attention NPZ's ``profile`` entry;
+- ``<checkpoints>/<from>/`` -> ``<checkpoints>/<to>/``: the profile and the config's name inside every
+  ``.pt`` checkpoint and ``.json`` status;
+- ``<results>/policies/<from>/`` -> ``<results>/policies/<to>/`` and the names inside each policy file.
+
+It first checks, and changes nothing when a check fails: ``to`` is a profile's canonical name
+under the current code; each checkpoint's recorded configuration (name and iteration count aside)
+equals the configuration ``to`` means now, so the new name is true; nothing of ``to`` exists yet.
+Without checkpoints (a fresh clone holds only rows) the configuration cannot be checked: the command
+then refuses unless ``--trust-rows`` is given. The last line printed is a JSON summary.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: config entries that may differ between a run and its profile (the run's --iterations) or are the name
+_FREE_KEYS = ("name", "iterations")
+
+
+@dataclass
+class Plan:
+    """What a relabel would change (paths), and why it may not."""
+    csv_files: list[Path] = field(default_factory=list)
+    npz_files: list[Path] = field(default_factory=list)
+    checkpoint_files: list[Path] = field(default_factory=list)
+    status_files: list[Path] = field(default_factory=list)
+    policy_files: list[Path] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
+
+
+def _csv_files(results_dir: Path) -> list[Path]:
+    roots = [results_dir / k for k in ("train", "transfer", "attention")]
+    roots += [results_dir / "stats" / k for k in ("train", "transfer")]
+    return sorted(p for r in roots if r.is_dir() for p in r.glob("*/*/seed*.csv"))
+
+
+def _profiles_in(path: Path) -> set[str]:
+    with open(path, newline="") as f:
+        return {r.get("profile", "") for r in csv.DictReader(f)}
+
+
+def _comparable(config: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in config.items() if k not in _FREE_KEYS}
+
+
+def plan(source: str, target: str, results_dir: str | Path = "results",
+         checkpoint_dir: str | Path = "checkpoints", trust_rows: bool = False) -> Plan:
+    """Find what carries ``source`` and check that relabelling it ``target`` is true and safe."""
+    from hmlib.config import get_profile
+    from hmlib.experiments import load_checkpoint
+
+    results_dir, checkpoint_dir = Path(results_dir), Path(checkpoint_dir)
+    out = Plan()
+    try:
+        want = get_profile(target)
+    except ValueError as exc:
+        out.problems.append(str(exc))
+        return out
+    if want.name != target:
+        out.problems.append(f"{target!r} is not a canonical profile name: under the current code it reads "
+                            f"{want.name!r}; relabel to that")
+    if source == target:
+        out.problems.append("--from and --to are the same name")
+    for p in _csv_files(results_dir):
+        names = _profiles_in(p)
+        if source in names:
+            out.csv_files.append(p)
+        if target in names:
+            out.problems.append(f"{p} already holds rows of {target!r}")
+    for p in sorted((results_dir / "attention").glob("*/*/seed*.npz")) if (results_dir / "attention").is_dir() else []:
+        with np.load(p, allow_pickle=False) as z:
+            if "profile" in z.files and str(z["profile"]) == source:
+                out.npz_files.append(p)
+    src_ck, dst_ck = checkpoint_dir / source, checkpoint_dir / target
+    if dst_ck.exists() and any(dst_ck.rglob("*")):
+        out.problems.append(f"{dst_ck} already exists")
+    if src_ck.is_dir():
+        out.checkpoint_files = sorted(src_ck.rglob("*.pt"))
+        out.status_files = sorted(src_ck.rglob("*.json"))
+    src_pol, dst_pol = results_dir / "policies" / source, results_dir / "policies" / target
+    if dst_pol.exists() and any(dst_pol.rglob("*")):
+        out.problems.append(f"{dst_pol} already exists")
+    if src_pol.is_dir():
+        out.policy_files = sorted(src_pol.rglob("*.pt"))
+    expect = _comparable(want.to_dict())
+    for p in out.checkpoint_files:
+        ck = load_checkpoint(p)
+        if ck.get("profile") != source:
+            out.problems.append(f"{p} names profile {ck.get('profile')!r}, not {source!r}")
+            continue
+        have = _comparable(ck.get("config") or {})
+        if have != expect:
+            diff = sorted(k for k in set(have) | set(expect) if have.get(k) != expect.get(k))
+            out.problems.append(f"{p}: its configuration is not what {target!r} means now (differs in "
+                                f"{', '.join(diff)}); that name would be false")
+    if not out.checkpoint_files and (out.csv_files or out.npz_files) and not trust_rows:
+        out.problems.append(f"no checkpoint of {source!r} under {checkpoint_dir} to check the configuration "
+                            "against; pass --trust-rows if you know the rows were made with what "
+                            f"{target!r} means now")
+    if not (out.csv_files or out.npz_files or out.checkpoint_files or out.policy_files):
+        out.problems.append(f"nothing carries profile {source!r} under {results_dir} or {checkpoint_dir}")
+    return out
+
+
+def _rename_payload(d: dict[str, Any], source: str, target: str) -> dict[str, Any]:
+    d = dict(d)
+    if d.get("profile") == source:
+        d["profile"] = target
+    cfg = d.get("config")
+    if isinstance(cfg, dict) and cfg.get("name") == source:
+        d["config"] = {**cfg, "name": target}
+    if isinstance(d.get("identity"), dict):
+        d["identity"] = _rename_payload(d["identity"], source, target)
+    return d
+
+
+def _rewrite_csv(path: Path, source: str, target: str) -> None:
+    from hmlib.experiments import _atomic_write_bytes, results_lock
+
+    with results_lock(path):
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            columns, rows = reader.fieldnames or [], list(reader)
+        for r in rows:
+            if r.get("profile") == source:
+                r["profile"] = target
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+        _atomic_write_bytes(path, buf.getvalue().encode())
+
+
+def _move_tree(files: list[Path], src_root: Path, dst_root: Path, rewrite) -> None:
+    from hmlib.experiments import _atomic_write_bytes
+
+    for p in files:
+        _atomic_write_bytes(dst_root / p.relative_to(src_root), rewrite(p))
+    shutil.rmtree(src_root)
+
+
+def apply(p: Plan, source: str, target: str, results_dir: str | Path = "results",
+          checkpoint_dir: str | Path = "checkpoints") -> None:
+    """Carry out a checked :func:`plan` (ValueError if it has problems)."""
+    import torch
+
+    from hmlib.experiments import _atomic_write_bytes, load_checkpoint
+
+    if p.problems:
+        raise ValueError("relabel refused: " + "; ".join(p.problems))
+    results_dir, checkpoint_dir = Path(results_dir), Path(checkpoint_dir)
+    for f in p.csv_files:
+        _rewrite_csv(f, source, target)
+    for f in p.npz_files:
+        with np.load(f, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        arrays["profile"] = np.asarray(target)
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **arrays)
+        _atomic_write_bytes(f, buf.getvalue())
+
+    def pt(path: Path) -> bytes:
+        buf = io.BytesIO()
+        torch.save(_rename_payload(load_checkpoint(path), source, target), buf)
+        return buf.getvalue()
+
+    def status(path: Path) -> bytes:
+        try:
+            d = json.loads(path.read_text())
+        except ValueError:
+            return path.read_bytes()
+        return (json.dumps(_rename_payload(d, source, target), indent=1) + "\n").encode()
+
+    if p.checkpoint_files or p.status_files:
+        src = checkpoint_dir / source
+        _move_tree(p.checkpoint_files + p.status_files, src, checkpoint_dir / target,
+                   lambda f: pt(f) if f.suffix == ".pt" else status(f))
+    if p.policy_files:
+        src = results_dir / "policies" / source
+        _move_tree(p.policy_files, src, results_dir / "policies" / target, pt)
+
+
+def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
+    parser.add_argument("--from", dest="source", required=True, help="the profile name the runs carry now")
+    parser.add_argument("--to", dest="target", required=True, help="the name that means their configuration now")
+    parser.add_argument("--results-dir", default="results")
+    parser.add_argument("--checkpoint-dir", default="checkpoints")
+    parser.add_argument("--trust-rows", action="store_true",
+                        help="relabel rows even without a checkpoint to check their configuration against")
+    parser.add_argument("--dry-run", action="store_true", help="print what would change, change nothing")
+
+
+def run(args: argparse.Namespace) -> int:
+    p = plan(args.source, args.target, args.results_dir, args.checkpoint_dir, args.trust_rows)
+    summary = {"from": args.source, "to": args.target, "csv_files": [str(f) for f in p.csv_files],
+               "npz_files": [str(f) for f in p.npz_files], "checkpoints": [str(f) for f in p.checkpoint_files],
+               "policies": [str(f) for f in p.policy_files], "problems": p.problems, "applied": False}
+    if p.problems:
+        for msg in p.problems:
+            print(f"relabel: {msg}")
+        print(json.dumps(summary))
+        return 2
+    if not args.dry_run:
+        apply(p, args.source, args.target, args.results_dir, args.checkpoint_dir)
+        summary["applied"] = True
+    print(json.dumps(summary))
+    return 0
