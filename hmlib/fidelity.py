@@ -154,11 +154,13 @@ def run(args: argparse.Namespace) -> int:
     from hmlib.config import get_profile
     from hmlib.figures import save_figure
 
+    canonical = []
     for name in args.profiles:
-        get_profile(name)  # unknown profile or bad override: a clear error
+        canonical.append(get_profile(name).name)  # unknown profile or bad override: a clear error
         if base_profile_name(name) in REDUCED_PROFILES:
             raise SystemExit(f"fidelity: {name!r} is a reduced profile; its iterations are not the paper's "
                              f"(compare cpu, paper or their ablations)")
+    args.profiles = list(dict.fromkeys(canonical))  # cpu+lr=1e-4 is cpu: the names the rows carry
     df = read_results(args.results_dir, "train", [args.task], [args.method], seeds=args.seeds, robots=args.robots)
     cv = variant_curves(df, args.profiles)
     if cv.empty:
