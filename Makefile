@@ -60,7 +60,7 @@ figures: setup ## regenerate every figure from results/ only (no training); NB=0
 	$(PY) -m hmlib notebooks --profile $(PROFILE) $(NB_ONLY) $(ROBOTS_OPT)
 
 fidelity: setup ## Walker-v0 HM-D (paper robots) per iteration against the paper, with its ablations (figures/fidelity_*)
-	$(PY) -m hmlib fidelity --task Walker-v0 --method hm-d --robots paper --profiles cpu cpu+node_stats=body
+	$(PY) -m hmlib fidelity --task Walker-v0 --method hm-d --robots paper --profiles cpu cpu+node_stats=kind
 
 clean: ## remove caches (keeps results/, figures/, executed notebooks and checkpoints/)
 	rm -rf .pytest_cache

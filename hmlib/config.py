@@ -69,10 +69,12 @@ class PPOConfig:
     """Scale rewards per body by the running std of that body's discounted return."""
     node_stats: str = "kind"
     """Node-feature statistics: "kind" = one mean/std per feature shared by all cells and bodies
-    (the design's default); "cell" = one per (cell slot, feature), shared by bodies (closer to the
-    original's per-dimension normalisation, which removes each cell's static offset from the COM);
+    (the design's choice; used by smoke and quick); "cell" = one per (cell slot, feature), shared
+    by bodies (closer to the original's per-dimension normalisation, which removes each cell's
+    static offset from the COM);
     "body" = one per body and (cell slot, feature), global features per body too: the original's
-    one VecNormalize per robot. With "body", an unseen body's statistics are gathered from a
+    one VecNormalize per robot, the cpu and paper profiles' setting (it learnt far faster at the
+    paper's protocol, issue 10). With "body", an unseen body's statistics are gathered from a
     rollout of the FROZEN policy on it before zero-shot (no update, no weight change), and keep
     updating during fine-tuning (see :func:`hmlib.ppo.gather_obs_stats`)."""
     obs_clip: float = 10.0
@@ -165,10 +167,14 @@ class Profile:
         return d
 
 
+# node_stats="body" (one set of observation statistics per body, as the original's one VecNormalize
+# per robot): at the cpu protocol it learnt far faster than the shared statistics on Walker-v0
+# (issue 10; README, The fidelity gate); runs made before 2026-12-16 with the shared ones are
+# relabelled cpu+node_stats=kind.
 PAPER = Profile(
     name="paper",
     ppo=PPOConfig(n_envs=16, n_steps=128, n_epochs=4, minibatch_size=170, lr=1e-4, clip_coef=0.1,
-                  precision="auto"),
+                  precision="auto", node_stats="body"),
     n_train_bodies=15, n_unseen_bodies=10, iterations=1000, eval_interval=50,
     finetune_iterations=500, seeds=(0, 1, 2, 3, 4), catcher_eval_episodes=4,
 )

@@ -2,7 +2,7 @@
 beside the paper's curve, and the fidelity gate.
 
 ``python -m hmlib fidelity [--task Walker-v0] [--method hm-d] [--robots paper] [--seeds 0]
-[--profiles cpu cpu+node_stats=body ...]`` reads the training rows of each profile (a profile with
+[--profiles cpu cpu+node_stats=kind ...]`` reads the training rows of each profile (a profile with
 ``--set`` overrides is an ablation of its base profile), averages them over the training bodies,
 sets them beside the paper's digitised curve (``hmlib/data/paper_curves.csv``, linearly
 interpolated between its points, which are 50 iterations apart) and writes
@@ -143,7 +143,7 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--task", default="Walker-v0")
     parser.add_argument("--method", default="hm-d")
     parser.add_argument("--robots", default="paper", help="robot set of the runs (default paper)")
-    parser.add_argument("--profiles", nargs="+", default=["cpu", "cpu+node_stats=body"],
+    parser.add_argument("--profiles", nargs="+", default=["cpu", "cpu+node_stats=kind"],
                         help="profiles to compare (the paper's iteration: cpu, paper and their --set ablations)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="seeds (default: all found)")
     parser.add_argument("--results-dir", default="results")

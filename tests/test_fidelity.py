@@ -32,11 +32,11 @@ def _write(root: Path, df: pd.DataFrame) -> None:
 
 def test_variant_curves_average_bodies_per_profile():
     df = pd.concat([_run_rows("cpu", 0, {0: (0.0, 0.1), 10: (0.5, 1.0)}),
-                    _run_rows("cpu+node_stats=body", 0, {0: (0.0, 0.1), 10: (0.7, 2.0)}),
+                    _run_rows("cpu+node_stats=kind", 0, {0: (0.0, 0.1), 10: (0.7, 2.0)}),
                     _run_rows("quick", 0, {0: (9.0, 9.0)})])
-    cv = FD.variant_curves(df, ["cpu", "cpu+node_stats=body"])
-    assert set(cv["profile"]) == {"cpu", "cpu+node_stats=body"}          # other profiles left out
-    r = cv[(cv["profile"] == "cpu+node_stats=body") & (cv["iteration"] == 10)].iloc[0]
+    cv = FD.variant_curves(df, ["cpu", "cpu+node_stats=kind"])
+    assert set(cv["profile"]) == {"cpu", "cpu+node_stats=kind"}          # other profiles left out
+    r = cv[(cv["profile"] == "cpu+node_stats=kind") & (cv["iteration"] == 10)].iloc[0]
     assert (r["deterministic"], r["stochastic"], r["n_bodies"]) == pytest.approx((0.7, 2.0, 3))
 
 
@@ -63,7 +63,7 @@ def test_gate(values, status):
 
 def test_command_writes_figure_and_table(tmp_path, capsys):
     _write(tmp_path / "res", pd.concat([_run_rows("cpu", 0, {0: (0.0, 0.1), 10: (0.4, 0.9)}),
-                                        _run_rows("cpu+node_stats=body", 0, {0: (0.0, 0.1), 10: (0.6, 1.5)})]))
+                                        _run_rows("cpu+node_stats=kind", 0, {0: (0.0, 0.1), 10: (0.6, 1.5)})]))
     stats = R.stats_path(tmp_path / "res", "train", "Walker-v0", "hm-d", 0)
     stats.parent.mkdir(parents=True)
     pd.DataFrame([dict(task="Walker-v0", method="hm-d", seed=0, profile="cpu", robots="paper", phase="train",
@@ -73,7 +73,7 @@ def test_command_writes_figure_and_table(tmp_path, capsys):
     assert main(["fidelity", "--results-dir", str(tmp_path / "res"), "--figures-dir", str(tmp_path / "fig")]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["runs"][0]["diagnostics"]["approx_kl"] == [0.002] and out["runs"][1]["diagnostics"]["iteration"] == []
-    assert [r["profile"] for r in out["runs"]] == ["cpu", "cpu+node_stats=body"]
+    assert [r["profile"] for r in out["runs"]] == ["cpu", "cpu+node_stats=kind"]
     assert out["runs"][1]["stochastic"] == [0.1, 1.5] and out["runs"][0]["gate"]["status"] == "not reached"
     for ext in ("png", "svg", "md"):
         assert (tmp_path / "fig" / f"fidelity_Walker-v0_hm-d.{ext}").is_file()

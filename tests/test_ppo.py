@@ -259,16 +259,17 @@ def test_cpu_is_the_papers_iteration_and_quick_the_former_cpu():
     assert (q.n_envs, q.n_steps, q.n_epochs, q.minibatch_size, q.lr, q.clip_coef) == (2, 128, 2, 256, 3e-4, 0.2)
     assert (quick.iterations, quick.eval_interval, quick.finetune_iterations, quick.seeds,
             quick.catcher_eval_episodes) == (70, 10, 35, (0,), 2)
-    assert cpu.ppo.node_stats == paper.ppo.node_stats == "kind"   # the default normalisation is unchanged
+    assert cpu.ppo.node_stats == paper.ppo.node_stats == "body"   # per-body statistics (issue 10)
+    assert quick.ppo.node_stats == get_profile("smoke").ppo.node_stats == "kind"   # the reduced ones: shared
 
 
 def test_ppo_overrides_parse_by_type_and_name_the_profile():
-    o = parse_overrides(["node_stats=body", "lr=3e-4", "norm_reward=false", "target_kl=None", "n_epochs=2"])
-    assert o == {"node_stats": "body", "lr": 3e-4, "norm_reward": False, "target_kl": None, "n_epochs": 2}
+    o = parse_overrides(["node_stats=kind", "lr=3e-4", "norm_reward=false", "target_kl=None", "n_epochs=2"])
+    assert o == {"node_stats": "kind", "lr": 3e-4, "norm_reward": False, "target_kl": None, "n_epochs": 2}
     assert isinstance(o["lr"], float) and isinstance(o["n_epochs"], int)
     p = profile_with_overrides("cpu", o)
-    assert p.name == "cpu+lr=0.0003+n_epochs=2+node_stats=body+norm_reward=False"
-    assert (p.ppo.node_stats, p.ppo.lr, p.ppo.norm_reward, p.ppo.n_epochs) == ("body", 3e-4, False, 2)
+    assert p.name == "cpu+lr=0.0003+n_epochs=2+node_stats=kind+norm_reward=False"
+    assert (p.ppo.node_stats, p.ppo.lr, p.ppo.norm_reward, p.ppo.n_epochs) == ("kind", 3e-4, False, 2)
     assert p.iterations == 100 and p.ppo.n_envs == 16             # the rest is cpu's
     assert get_profile(p.name) == p                               # the name alone identifies the run
     assert get_profile("cpu+lr=3e-4").name == "cpu+lr=0.0003"     # canonical spelling

@@ -113,7 +113,7 @@ def test_estimates_come_from_the_measured_table():
     scaled, measured = sw.stage_seconds(get_profile("paper"), "metamorph", "train")
     assert not measured and scaled > sw.stage_seconds(get_profile("paper"), "hm-d", "train")[0]
     # a profile with PPO overrides is estimated from its base profile's rows
-    assert sw.stage_seconds(get_profile("cpu+node_stats=body"), "hm-d", "train") == \
+    assert sw.stage_seconds(get_profile("cpu+node_stats=kind"), "hm-d", "train") == \
         sw.stage_seconds(CPU, "hm-d", "train")
     assert sw._makespan([3, 2, 2, 1], 2) == 4 and sw._makespan([3, 2, 2, 1], 1) == 8
 
@@ -132,9 +132,9 @@ def test_chain_job_commands_overwrite_only_before_a_forced_stage_starts(tmp_path
 
     back = pickle.loads(pickle.dumps(job))         # what submitit resubmits on requeue
     assert back.started == {"train"} and back.forced == {"train"} and back._proc is None
-    gen = sw.ChainJob("Catcher-v0", "hm-n", 0, "cpu+node_stats=body", ["train"], "r", "c", threads=1, robots="hmlib")
+    gen = sw.ChainJob("Catcher-v0", "hm-n", 0, "cpu+node_stats=kind", ["train"], "r", "c", threads=1, robots="hmlib")
     cmd = gen.command("train", 1)
-    assert cmd[cmd.index("--robots") + 1] == "hmlib" and cmd[cmd.index("--profile") + 1] == "cpu+node_stats=body"
+    assert cmd[cmd.index("--robots") + 1] == "hmlib" and cmd[cmd.index("--profile") + 1] == "cpu+node_stats=kind"
     cuda = sw.ChainJob("Walker-v0", "hm-n", 0, "paper", ["train"], "r", "c", threads=8, device="cuda")
     assert cuda.command("train", 8)[-3:-1] == ["--device", "cuda"]
 
