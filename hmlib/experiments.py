@@ -52,7 +52,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -170,7 +170,7 @@ def _rewrite_rows(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[
 
 
 @contextlib.contextmanager
-def results_lock(path: Path) -> Iterable[None]:
+def results_lock(path: Path) -> Iterator[None]:
     """Hold an exclusive ``flock`` on ``<folder>/.<name>.lock`` while a results CSV is read and
     rewritten or appended to: runs of several profiles of one (task, method, seed), e.g. an
     ablation beside its base run, share the file and must not lose each other's rows."""
@@ -830,9 +830,9 @@ def add_run_arguments(parser: argparse.ArgumentParser, set_note: str = "transfer
                              "(generated, every task); default: paper where the task has it, else hmlib")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                         help="override a PPOConfig field, n_train_bodies / n_unseen_bodies, or a network option "
-                             "model.<option> (repeatable, e.g. --set node_stats=body --set lr=3e-4 --set "
+                             "model.<option> (repeatable, e.g. --set node_stats=kind --set lr=3e-4 --set "
                              "n_train_bodies=12 --set model.pos_std=1.0); "
-                             "the profile name then carries it (cpu+lr=0.0003+node_stats=body) in rows and "
+                             "the profile name then carries it (cpu+lr=0.0003+node_stats=kind) in rows and "
                              f"checkpoint paths; {set_note}")
     parser.add_argument("--results-dir", default="results", help="results root (default results/)")
     parser.add_argument("--checkpoint-dir", default="checkpoints", help="checkpoint root (default checkpoints/)")
