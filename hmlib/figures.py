@@ -68,7 +68,9 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
 
     ``summary``: :func:`seed_summary` rows. ``paper_x``: "scaled" stretches the paper's iterations
     (0..1000 or 0..500) over our iteration range (our profiles train far shorter; the axis then
-    reads "fraction of the run"), "iteration" draws them on their own iterations.
+    reads "fraction of the run"), "iteration" draws them on their own iterations, up to the
+    paper's first digitised point at or past our last iteration (so a partial run is not squeezed
+    against a 1000-iteration axis).
     ``mark_zero`` draws iteration 0 as a marker (zero-shot). Returns the matplotlib Figure.
     """
     if paper_x not in ("scaled", "iteration"):
@@ -97,6 +99,11 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
                 handles[(method, rset)] = h
             if paper is not None:
                 p = paper[(paper["task"] == task) & (paper["method"] == method)].sort_values("iteration")
+                if len(p) and paper_x == "iteration" and ours_max > 0:
+                    # on the paper's own iterations, up to its first digitised point past our last one
+                    past = p["iteration"][p["iteration"] >= ours_max]
+                    if len(past):
+                        p = p[p["iteration"] <= past.min()]
                 if len(p):
                     pi = p["iteration"].to_numpy(float)
                     ax.plot(_paper_x(pi, pi.max(), ours_max, paper_x), p["mean_return"], color=color,

@@ -298,9 +298,9 @@ def test_paper_curves_rescaled_to_our_run(params):
     fig = F.plot_curves(summary, R.load_paper_curves("train"), ["Walker-v0"], ["hm-d"], paper_x="scaled")
     xs = [line.get_xdata() for line in fig.axes[0].get_lines()]
     assert max(xs[1]) == pytest.approx(4.0)  # paper 0..1000 stretched over our 0..4
-    for kwargs in ({"paper_x": "iteration"}, {}):  # the default draws the paper on its own iterations
+    for kwargs in ({"paper_x": "iteration"}, {}):  # the default draws the paper on its own iterations,
         fig = F.plot_curves(summary, R.load_paper_curves("train"), ["Walker-v0"], ["hm-d"], **kwargs)
-        assert max(fig.axes[0].get_lines()[1].get_xdata()) == 1000
+        assert list(fig.axes[0].get_lines()[1].get_xdata()) == [0, 50]  # up to its first point past ours (4)
 
 
 def test_attention_figures(tmp_path):
