@@ -348,13 +348,14 @@ def _fmt(value: Any) -> str:
     return "None" if value is None else str(value)
 
 
+_UNSET = object()
+
+
 def _base_value(base: Profile, key: str) -> Any:
+    """The base profile's value of an override key (``_UNSET`` for a model option it does not set)."""
     if key.startswith(MODEL_PREFIX):
         return base.model_overrides.get(key[len(MODEL_PREFIX):], _UNSET)
     return getattr(base, key) if key in PROFILE_OVERRIDES else getattr(base.ppo, key)
-
-
-_UNSET = object()
 
 
 def profile_with_overrides(profile: str | Profile, overrides: dict[str, Any] | None) -> Profile:
@@ -366,20 +367,17 @@ def profile_with_overrides(profile: str | Profile, overrides: dict[str, Any] | N
     prof = get_profile(profile) if isinstance(profile, str) else profile
     base = PROFILES[base_profile_name(prof.name)]
     fields = ppo_fields()
-    current = {**{k: getattr(prof.ppo, k) for k in fields}, **{k: getattr(prof, k) for k in PROFILE_OVERRIDES},
-               **{MODEL_PREFIX + k: v for k, v in prof.model_overrides.items()}}
-    merged = {k: v for k, v in current.items() if v != _base_value(base, k)}
-    for k, v in (overrides or {}).items():
+    for k in overrides or {}:
         if k not in fields and k not in PROFILE_OVERRIDES and not k.startswith(MODEL_PREFIX):
             raise ValueError(f"unknown PPOConfig field {k!r}; fields: {', '.join(fields)}")
-        merged[k] = v
-    merged = {k: v for k, v in merged.items() if v != _base_value(base, k)}
+    current = {**{k: getattr(prof.ppo, k) for k in fields}, **{k: getattr(prof, k) for k in PROFILE_OVERRIDES},
+               **{MODEL_PREFIX + k: v for k, v in prof.model_overrides.items()}, **(overrides or {})}
+    merged = {k: v for k, v in current.items() if v != _base_value(base, k)}
     ppo = dataclasses.replace(base.ppo, **{k: v for k, v in merged.items() if k in fields})
     model = {**base.model_overrides,
              **{k[len(MODEL_PREFIX):]: v for k, v in merged.items() if k.startswith(MODEL_PREFIX)}}
-    counts = {k: v for k, v in merged.items() if k in PROFILE_OVERRIDES}
+    counts = {k: merged.get(k, getattr(base, k)) for k in PROFILE_OVERRIDES}
     name = OVERRIDE_SEP.join([base.name] + [f"{k}={_fmt(merged[k])}" for k in sorted(merged)])
-    counts = {**{k: getattr(base, k) for k in PROFILE_OVERRIDES}, **counts}
     return dataclasses.replace(prof, name=name, ppo=ppo, model_overrides=model, **counts)
 
 

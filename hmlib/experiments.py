@@ -205,7 +205,9 @@ def _append_rows(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[s
 def _keep_rows(path: Path, profile: str, robots: str, max_iteration: int,
                columns: Sequence[str] = RESULT_COLUMNS) -> None:
     """Drop the rows of this (profile, robots) with iteration > max_iteration (-1: all of them);
-    keep every other row (under :func:`results_lock`)."""
+    keep every other row (under :func:`results_lock`; no file: nothing to drop)."""
+    if not path.exists():
+        return
     with results_lock(path):
         rows = read_rows(path)
         kept = [r for r in rows if r["profile"] != profile or r["robots"] != robots

@@ -22,7 +22,6 @@ then refuses unless ``--trust-rows`` is given. The last line printed is a JSON s
 from __future__ import annotations
 
 import argparse
-import csv
 import io
 import json
 import shutil
@@ -54,8 +53,9 @@ def _csv_files(results_dir: Path) -> list[Path]:
 
 
 def _profiles_in(path: Path) -> set[str]:
-    with open(path, newline="") as f:
-        return {r.get("profile", "") for r in csv.DictReader(f)}
+    from hmlib.experiments import read_rows
+
+    return {r.get("profile", "") for r in read_rows(path)}
 
 
 def _comparable(config: dict[str, Any]) -> dict[str, Any]:
@@ -134,36 +134,29 @@ def _rename_payload(d: dict[str, Any], source: str, target: str) -> dict[str, An
 
 
 def _rewrite_csv(path: Path, source: str, target: str) -> None:
-    from hmlib.experiments import _atomic_write_bytes, results_lock
+    """The file's rows with ``profile`` source -> target, its own columns kept (under the results lock)."""
+    from hmlib.experiments import _header, _rewrite_rows, read_rows, results_lock
 
     with results_lock(path):
-        with open(path, newline="") as f:
-            reader = csv.DictReader(f)
-            columns, rows = reader.fieldnames or [], list(reader)
+        columns, rows = _header(path) or [], read_rows(path)
         for r in rows:
             if r.get("profile") == source:
                 r["profile"] = target
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
-        w.writeheader()
-        w.writerows(rows)
-        _atomic_write_bytes(path, buf.getvalue().encode())
+        _rewrite_rows(path, rows, columns)
 
 
-def _move_tree(files: list[Path], src_root: Path, dst_root: Path, rewrite) -> None:
-    from hmlib.experiments import _atomic_write_bytes
-
+def _move_tree(files: list[Path], src_root: Path, dst_root: Path, write) -> None:
+    """``write(src, dst)`` for every file (its path under ``dst_root`` as under ``src_root``), then
+    remove ``src_root``."""
     for p in files:
-        _atomic_write_bytes(dst_root / p.relative_to(src_root), rewrite(p))
+        write(p, dst_root / p.relative_to(src_root))
     shutil.rmtree(src_root)
 
 
 def apply(p: Plan, source: str, target: str, results_dir: str | Path = "results",
           checkpoint_dir: str | Path = "checkpoints") -> None:
     """Carry out a checked :func:`plan` (ValueError if it has problems)."""
-    import torch
-
-    from hmlib.experiments import _atomic_write_bytes, load_checkpoint
+    from hmlib.experiments import _atomic_write_bytes, _status_write, load_checkpoint, read_status, save_checkpoint
 
     if p.problems:
         raise ValueError("relabel refused: " + "; ".join(p.problems))
@@ -178,22 +171,20 @@ def apply(p: Plan, source: str, target: str, results_dir: str | Path = "results"
         np.savez_compressed(buf, **arrays)
         _atomic_write_bytes(f, buf.getvalue())
 
-    def pt(path: Path) -> bytes:
-        buf = io.BytesIO()
-        torch.save(_rename_payload(load_checkpoint(path), source, target), buf)
-        return buf.getvalue()
+    def pt(src: Path, dst: Path) -> None:
+        save_checkpoint(dst, _rename_payload(load_checkpoint(src), source, target))
 
-    def status(path: Path) -> bytes:
-        try:
-            d = json.loads(path.read_text())
-        except ValueError:
-            return path.read_bytes()
-        return (json.dumps(_rename_payload(d, source, target), indent=1) + "\n").encode()
+    def status(src: Path, dst: Path) -> None:
+        d = read_status(src)
+        if d is None:  # unreadable: moved as it is
+            _atomic_write_bytes(dst, src.read_bytes())
+        else:
+            _status_write(dst, _rename_payload(d, source, target))
 
     if p.checkpoint_files or p.status_files:
         src = checkpoint_dir / source
         _move_tree(p.checkpoint_files + p.status_files, src, checkpoint_dir / target,
-                   lambda f: pt(f) if f.suffix == ".pt" else status(f))
+                   lambda f, dst: (pt if f.suffix == ".pt" else status)(f, dst))
     if p.policy_files:
         src = results_dir / "policies" / source
         _move_tree(p.policy_files, src, results_dir / "policies" / target, pt)
