@@ -203,17 +203,19 @@ def _append_rows(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[s
 
 
 def _keep_rows(path: Path, profile: str, robots: str, max_iteration: int,
-               columns: Sequence[str] = RESULT_COLUMNS) -> None:
+               columns: Sequence[str] = RESULT_COLUMNS) -> int:
     """Drop the rows of this (profile, robots) with iteration > max_iteration (-1: all of them);
-    keep every other row (under :func:`results_lock`; no file: nothing to drop)."""
+    keep every other row (under :func:`results_lock`; no file: nothing to drop). Returns how many
+    rows were dropped."""
     if not path.exists():
-        return
+        return 0
     with results_lock(path):
         rows = read_rows(path)
         kept = [r for r in rows if r["profile"] != profile or r["robots"] != robots
                 or int(r["iteration"]) <= max_iteration]
         if len(kept) != len(rows):
             _rewrite_rows(path, kept, columns)
+        return len(rows) - len(kept)
 
 
 # ----------------------------------------------------------------------------- building blocks
@@ -449,6 +451,19 @@ def _ppo_loop(stage: _Stage, trainer: Any, evaluator: Any, ident: dict[str, Any]
         bar.close()
 
 
+def _complete_in_results(stage: _Stage, results_dir: str | Path, kind: str, prof: Profile, task: str, method: str,
+                         seed: int, robots: str, overwrite: bool) -> bool:
+    """A run without its checkpoint whose committed results already hold its final rows (a fresh
+    clone): say so and leave them (True), unless ``overwrite``. Starting it over would replace
+    committed rows with a rerun's."""
+    if overwrite or stage.latest.exists() or not rows_complete(results_dir, kind, task, method, seed, prof, robots):
+        return False
+    what = "train" if kind == "train" else "transfer"
+    print(f"{what} {task} {method} seed{seed} ({prof.name}, {robots} robots) is complete in {stage.csv_path} "
+          f"(no checkpoint here): nothing to do; --overwrite starts it over")
+    return True
+
+
 def _prepare_stage(stage: _Stage, ident: dict[str, Any], profile: Profile, resume: bool,
                    overwrite: bool) -> dict[str, Any] | None:
     """Decide fresh start vs resume; fix up the CSV accordingly; returns the resume state or None."""
@@ -464,8 +479,11 @@ def _prepare_stage(stage: _Stage, ident: dict[str, Any], profile: Profile, resum
         for path, columns in ((stage.csv_path, RESULT_COLUMNS), (stage.stats_path, STATS_COLUMNS)):
             _keep_rows(path, profile.name, ident["robots"], int(state["iteration"]), columns)
         return state
-    for path, columns in ((stage.csv_path, RESULT_COLUMNS), (stage.stats_path, STATS_COLUMNS)):
-        _keep_rows(path, profile.name, ident["robots"], -1, columns)
+    dropped = _keep_rows(stage.csv_path, profile.name, ident["robots"], -1)
+    _keep_rows(stage.stats_path, profile.name, ident["robots"], -1, STATS_COLUMNS)
+    if dropped:
+        print(f"{stage.kind} starts over (no checkpoint {stage.latest} to resume from): the {dropped} rows of "
+              f"this run in {stage.csv_path} are rewritten as it goes")
     return None
 
 
@@ -484,6 +502,32 @@ def _with_iterations(prof: Profile, iterations: int | None) -> Profile:
     if int(iterations) < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
     return dataclasses.replace(prof, iterations=int(iterations))
+
+
+def policy_exported(results_dir: str | Path, profile: str, task: str, method: str, seed: int,
+                    finetune: bool = False, robots: str | None = None) -> bool:
+    """Whether the run's exported policy file exists (:func:`hmlib.results.policy_path`:
+    ``<results>/policies/<profile>/<robots>/<task>/<method>/seed<S>[-finetune].pt``)."""
+    return policy_path(results_dir, profile, task, method, seed, finetune, robots).is_file()
+
+
+def rows_complete(results_dir: str | Path, kind: str, task: str, method: str, seed: int, prof: Profile,
+                  robots: str | None = None) -> bool:
+    """Whether ``<results>/<kind>/...`` (kind "train" or "transfer") holds rows of this profile
+    (its name, which carries any PPO overrides) and robot set (``robots`` None: the task's default)
+    at the final iteration for every body of the stage."""
+    if kind not in ("train", "transfer"):
+        raise ValueError(f"kind must be 'train' or 'transfer', got {kind!r}")
+    final = prof.iterations if kind == "train" else prof.finetune_iterations
+    n = prof.n_train_bodies if kind == "train" else prof.n_unseen_bodies
+    phase = "train" if kind == "train" else "finetune"
+    robots = resolve_robots(task, robots)
+    bodies = set()
+    for r in read_rows(result_path(results_dir, kind, task, method, seed)):
+        if r.get("profile") == prof.name and r.get("robots") == robots and r.get("phase") == phase \
+                and r.get("iteration") == str(final):
+            bodies.add(r.get("body"))
+    return bodies >= {str(b) for b in range(n)}
 
 
 def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_dir: str | Path = "results",
@@ -514,6 +558,8 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
                         stage.latest)
         print(f"train {task} {method} seed{seed} ({prof.name}, {robots} robots) is complete: nothing to do")
         _export_if_missing(results_dir, checkpoint_dir, prof, task, method, seed, finetune=False, robots=robots)
+        return stage.csv_path
+    if _complete_in_results(stage, results_dir, "train", prof, task, method, seed, robots, overwrite):
         return stage.csv_path
     bodies = robot_bodies(task, "train", prof.n_train_bodies, robots)
     ident = _ident("train", task, method, seed, prof, bodies, robots, device)
@@ -567,6 +613,8 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     stage = _Stage("finetune", "finetune", "unseen", result_path(results_dir, "transfer", task, method, seed),
                    ck / "finetune_latest.pt", ck / "finetune_best.pt", ck / "finetune.json",
                    prof.finetune_iterations, 2, stats_path(results_dir, "transfer", task, method, seed))
+    if _complete_in_results(stage, results_dir, "transfer", prof, task, method, seed, robots, overwrite):
+        return stage.csv_path
     train_status = read_status(ck / "train.json")
     src = ck / f"{source}.pt"
     if not src.exists() or not (train_status or {}).get("complete"):

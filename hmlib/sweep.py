@@ -54,9 +54,8 @@ import hmlib
 from hmlib.config import (COST_REFERENCE_PROFILE, MEASURED_COST, STAGE_STARTUP_S, Profile, base_profile_name,
                           get_profile, parse_overrides, profile_with_overrides, threads_from_env)
 from hmlib.device import check_device
-from hmlib.experiments import (HM_METHODS, KNOWN_METHODS, checkpoint_path, read_rows, read_status, result_path,
-                               validate)
-from hmlib.results import policy_path
+from hmlib.experiments import (HM_METHODS, KNOWN_METHODS, checkpoint_path, policy_exported, read_rows, read_status,
+                               result_path, rows_complete, validate)
 from hmlib.robots import resolve_robots
 
 if TYPE_CHECKING:
@@ -73,32 +72,6 @@ DEFAULT_LOG_DIR = "logs/submitit"
 
 
 # ----------------------------------------------------------------------------- what is complete
-
-
-def policy_exported(results_dir: str | Path, profile: str, task: str, method: str, seed: int,
-                    finetune: bool = False, robots: str | None = None) -> bool:
-    """Whether the run's exported policy file exists (:func:`hmlib.results.policy_path`:
-    ``<results>/policies/<profile>/<robots>/<task>/<method>/seed<S>[-finetune].pt``)."""
-    return policy_path(results_dir, profile, task, method, seed, finetune, robots).is_file()
-
-
-def rows_complete(results_dir: str | Path, kind: str, task: str, method: str, seed: int, prof: Profile,
-                  robots: str | None = None) -> bool:
-    """Whether ``<results>/<kind>/...`` (kind "train" or "transfer") holds rows of this profile
-    (its name, which carries any PPO overrides) and robot set (``robots`` None: the task's default)
-    at the final iteration for every body of the stage."""
-    if kind not in ("train", "transfer"):
-        raise ValueError(f"kind must be 'train' or 'transfer', got {kind!r}")
-    final = prof.iterations if kind == "train" else prof.finetune_iterations
-    n = prof.n_train_bodies if kind == "train" else prof.n_unseen_bodies
-    phase = "train" if kind == "train" else "finetune"
-    robots = resolve_robots(task, robots)
-    bodies = set()
-    for r in read_rows(result_path(results_dir, kind, task, method, seed)):
-        if r.get("profile") == prof.name and r.get("robots") == robots and r.get("phase") == phase \
-                and r.get("iteration") == str(final):
-            bodies.add(r.get("body"))
-    return bodies >= {str(b) for b in range(n)}
 
 
 def attention_complete(results_dir: str | Path, task: str, method: str, seed: int, prof: Profile,

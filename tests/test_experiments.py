@@ -214,6 +214,31 @@ def test_complete_run_is_skipped_and_mismatch_refused(smoke_run, tmp_path):
                  checkpoint_dir=tmp_path / "ck", threads=1, progress=False)
 
 
+def test_complete_committed_rows_without_checkpoint_are_kept(smoke_run, tmp_path, capsys):
+    """A fresh clone (committed results, no checkpoints/): train and transfer leave the complete
+    rows alone, with or without --resume; --overwrite starts over."""
+    tmp, train_csv, transfer_csv, _ = smoke_run
+    results = tmp_path / "results"
+    shutil.copytree(tmp / "results", results)
+    kw = dict(profile="smoke", results_dir=results, checkpoint_dir=tmp_path / "empty-ck", threads=1, progress=False)
+    train_before = (results / train_csv.relative_to(tmp / "results")).read_text()
+    transfer_before = (results / transfer_csv.relative_to(tmp / "results")).read_text()
+    for resume in (True, False):
+        path = ex.train("Pusher-v0", "hm-d", 0, resume=resume, **kw)
+        assert path.read_text() == train_before
+        assert "is complete in" in capsys.readouterr().out
+        path = ex.transfer("Pusher-v0", "hm-d", 0, resume=resume, **kw)
+        assert path.read_text() == transfer_before
+    assert not (tmp_path / "empty-ck").exists()
+    # an incomplete run without its checkpoint starts over and says so
+    rows = ex.read_rows(path := results / train_csv.relative_to(tmp / "results"))
+    ex._rewrite_rows(path, [r for r in rows if int(r["iteration"]) < SMOKE.iterations], ex.RESULT_COLUMNS)
+    ex.train("Pusher-v0", "hm-d", 0, resume=True, **kw)
+    assert "starts over (no checkpoint" in capsys.readouterr().out
+    def no_wall(rows):
+        return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+    assert no_wall(ex.read_rows(path)) == no_wall(rows)      # the same seed rewrites the same rows
+
 def test_stochastic_evaluation_leaves_the_training_rows_and_others_rows_alone(smoke_run, tmp_path):
     """A run without the stochastic evaluation has the same deterministic rows (the evaluation never
     touches the training RNG), is written under its own profile name, and keeps the other rows."""
