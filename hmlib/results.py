@@ -559,7 +559,7 @@ def paper_at(p: pd.DataFrame, iteration: float) -> float:
 def _final(c: pd.DataFrame) -> tuple[int, pd.Series, float]:
     """(last iteration every seed reached, the per-seed values there, mean over the last 20%)."""
     last = int(c.groupby("seed")["iteration"].max().min())
-    seedwise = c.groupby("iteration")["mean_return"].mean()
+    seedwise = c[c["iteration"] <= last].groupby("iteration")["mean_return"].mean()  # iterations every seed has
     return last, c[c["iteration"] == last]["mean_return"], _last_fraction(seedwise.reset_index(drop=True),
                                                                           pd.Series(seedwise.index))
 
@@ -600,6 +600,40 @@ def final_returns_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> 
                                         p["iteration"].reset_index(drop=True)) if len(p) else math.nan,
         ))
     return _order(pd.DataFrame(rows))
+
+
+def at_iterations_table(df: pd.DataFrame, iterations: Sequence[int] = (50, 100),
+                        paper: pd.DataFrame | None = None) -> pd.DataFrame:
+    """Ours against the paper at fixed training iterations (comparable per iteration at the cpu and
+    paper profiles, whose iteration is the paper's): one row per (task, method, robots, iteration)
+    that at least one seed reached.
+
+    ``df``: train rows. Columns: task, method, robots, iteration, seeds (how many reached it),
+    ours (deterministic, mean over those seeds), ours_std, ours_stoch (the paper's protocol),
+    ours_stoch_std, paper (its curve there, linearly interpolated between digitised points),
+    stoch_vs_paper (ours_stoch / paper)."""
+    det, sto = per_seed_curves(df, "deterministic"), per_seed_curves(df, "stochastic")
+    if paper is None:
+        paper = load_paper_curves("train")
+    cols = ["task", "method", "robots", "iteration", "seeds", "ours", "ours_std", "ours_stoch",
+            "ours_stoch_std", "paper", "stoch_vs_paper"]
+    rows = []
+    for (task, method, robots), c in det.groupby(["task", "method", "robots"], sort=False):
+        cs = sto[(sto["task"] == task) & (sto["method"] == method) & (sto["robots"] == robots)]
+        p = paper[(paper["task"] == task) & (paper["method"] == method)]
+        for it in iterations:
+            at, s_at = c[c["iteration"] == it]["mean_return"], cs[cs["iteration"] == it]["mean_return"]
+            if at.empty:
+                continue
+            pv = paper_at(p, it)
+            s_mean = float(s_at.mean()) if len(s_at) else math.nan
+            rows.append(dict(task=task, method=method, robots=robots, iteration=int(it), seeds=int(len(at)),
+                             ours=float(at.mean()), ours_std=_std(at), ours_stoch=s_mean,
+                             ours_stoch_std=_std(s_at) if len(s_at) else math.nan, paper=pv,
+                             stoch_vs_paper=s_mean / pv if pv and not math.isnan(pv) else math.nan))
+    if not rows:
+        return pd.DataFrame(columns=cols)
+    return _order(pd.DataFrame(rows, columns=cols))
 
 
 def transfer_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> pd.DataFrame:

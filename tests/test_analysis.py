@@ -217,6 +217,7 @@ def test_final_returns_table_ours_vs_paper():
     row = t.iloc[0]
     assert row["iteration"] == 1 and row["seeds"] == 2
     assert row["ours_final"] == pytest.approx((1.5 + 2.5) / 2)
+    assert row["ours_last20"] == pytest.approx(2.0)   # over iterations every seed has (not seed 0's 2 alone)
     assert row["paper_final"] == pytest.approx(9.74)
     assert row["paper_last20"] == pytest.approx(9.92, abs=0.01)  # original-code.md §5.1: mean 800-1000
     assert np.isnan(row["ours_stoch_final"])                      # no stochastic column in these rows
@@ -226,6 +227,19 @@ def test_final_returns_table_ours_vs_paper():
     assert row["paper_at_iteration"] == pytest.approx(np.interp(1, w.iteration, w.mean_return))
     both = R.final_returns_table(df.assign(eval_return_stochastic=df["eval_return"] + 10)).iloc[0]
     assert both["ours_stoch_final"] == pytest.approx(row["ours_final"] + 10)
+
+
+def test_at_iterations_table_per_seed_reached_and_paper_interpolated():
+    df = pd.concat([_rows(seed=0, iters=(0, 50, 100)), _rows(seed=1, iters=(0, 50), ret=lambda it, b: it + b + 1)])
+    df = df.assign(eval_return_stochastic=df["eval_return"] / 2)
+    t = R.at_iterations_table(df, (50, 70, 100)).set_index("iteration")
+    assert list(t.index) == [50, 100]                      # 70: no evaluation there, no row
+    assert t.loc[50, "seeds"] == 2 and t.loc[100, "seeds"] == 1
+    assert t.loc[50, "ours"] == pytest.approx((50.5 + 51.5) / 2) and t.loc[100, "ours_std"] == 0.0
+    assert t.loc[50, "ours_stoch"] == pytest.approx(51.0 / 2)
+    assert t.loc[50, "paper"] == pytest.approx(6.01, abs=0.01)   # the README table of issue 10
+    assert t.loc[50, "stoch_vs_paper"] == pytest.approx(t.loc[50, "ours_stoch"] / t.loc[50, "paper"])
+    assert R.at_iterations_table(df, (500,)).empty
 
 
 def test_transfer_table_zero_shot_is_iteration_zero():

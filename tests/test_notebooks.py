@@ -85,6 +85,8 @@ def test_tables_from_fixtures_hold_ours_and_paper(executed):
     t = pd.read_csv(tmp / "fig" / "table_train_final.csv")
     assert len(t) == 8 and {"ours_final", "ours_stoch_final", "paper_at_iteration", "paper_final"} <= set(t.columns)
     assert set(t["robots"]) == {"paper"} and t["ours_stoch_final"].notna().all()
+    a = pd.read_csv(tmp / "fig" / "table_train_at_iterations.csv")   # the smoke fixtures stop before 50
+    assert {"iteration", "seeds", "ours", "ours_stoch", "paper", "stoch_vs_paper"} <= set(a.columns)
     z = pd.read_csv(tmp / "fig" / "table_transfer.csv")
     assert {"ours_zero_shot", "ours_stoch_zero_shot", "paper_zero_shot", "ours_finetuned", "paper_finetuned"} \
         <= set(z.columns)
