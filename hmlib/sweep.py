@@ -100,8 +100,10 @@ def attention_applies(task: str, method: str) -> bool:
 @dataclass
 class ChainPlan:
     """What a chain will do: ``run`` (stages in order), ``skipped`` (complete), ``forced`` (start
-    over: --rerun), ``resume_at`` (stage -> iteration its checkpoint holds), ``reason`` (stage ->
-    why it runs), ``seconds`` (estimate) and whether the estimate is measured or scaled."""
+    over with --overwrite: --rerun, or complete committed rows that must be made again because the
+    policy file or the checkpoint is missing), ``resume_at`` (stage -> iteration its checkpoint
+    holds), ``reason`` (stage -> why it runs), ``seconds`` (estimate) and whether the estimate is
+    measured or scaled."""
     task: str
     method: str
     seed: int
@@ -151,6 +153,7 @@ def plan_chain(task: str, method: str, seed: int, prof: Profile, stages: Sequenc
                 plan.reason[s] = f"resume at iteration {plan.resume_at[s]}"
             elif s != "attention" and rows_complete(results_dir, s, task, method, seed, prof, robots):
                 plan.reason[s] = "no policy file"
+                plan.forced.append(s)  # train/transfer leave complete rows alone unless told to start over
             else:
                 plan.reason[s] = "not complete" if s == "attention" else "start (no checkpoint)"
         needs_trained = [s for s in plan.run if s in ("transfer", "attention")]
@@ -159,6 +162,7 @@ def plan_chain(task: str, method: str, seed: int, prof: Profile, stages: Sequenc
             plan.skipped.remove("train")
             plan.run.insert(0, "train")
             plan.reason["train"] = f"its checkpoint is needed by {' and '.join(needs_trained)}"
+            plan.forced.insert(0, "train")
     secs, measured = 0.0, True
     for s in plan.run:
         t, m = stage_seconds(prof, method, s, plan.resume_at.get(s, 0))

@@ -17,6 +17,7 @@ from hmlib import sweep as sw
 from hmlib.config import MEASURED_COST, STAGE_STARTUP_S, get_profile
 from hmlib.device import check_device
 from hmlib.experiments import RESULT_COLUMNS, checkpoint_path, result_path
+from hmlib.results import policy_path
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = get_profile("smoke")
@@ -68,8 +69,9 @@ def test_plan_counts_committed_rows_and_policy_as_complete(tmp_path):
     assert not sw.rows_complete(res, "train", "Walker-v0", "hm-d", 0, CPU)   # another profile's rows
     assert not sw.rows_complete(res, "train", "Walker-v0", "hm-d", 0, SMOKE, "hmlib")   # another robot set's
     # rows alone are not enough: the exported policy is part of a complete run
-    assert sw.plan_chain("Walker-v0", "hm-d", 0, SMOKE, ["train"], res, ck).run == ["train"]
-    pol = sw.policy_path(res, "smoke", "Walker-v0", "hm-d", 0)
+    plan = sw.plan_chain("Walker-v0", "hm-d", 0, SMOKE, ["train"], res, ck)
+    assert plan.run == ["train"] and plan.forced == ["train"]    # made again: --overwrite, not --resume
+    pol = policy_path(res, "smoke", "Walker-v0", "hm-d", 0)
     assert pol == res / "policies" / "smoke" / "paper" / "Walker-v0" / "hm-d" / "seed0.pt"   # the task's default set
     pol.parent.mkdir(parents=True)
     pol.write_bytes(b"policy")
@@ -79,9 +81,12 @@ def test_plan_counts_committed_rows_and_policy_as_complete(tmp_path):
     # transfer still to run and train's checkpoint is absent (fresh clone): train runs again
     plan = sw.plan_chain("Walker-v0", "hm-d", 0, SMOKE, ["train", "transfer"], res, ck)
     assert plan.run == ["train", "transfer"] and "needed by transfer" in plan.reason["train"]
+    assert plan.forced == ["train"]
+    job = sw.ChainJob("Walker-v0", "hm-d", 0, "smoke", plan.run, res, ck, 1, forced=plan.forced)
+    assert "--overwrite" in job.command("train", 1) and "--resume" in job.command("transfer", 1)
     _write_rows(result_path(res, "transfer", "Walker-v0", "hm-d", 0), SMOKE, "finetune", SMOKE.finetune_iterations,
                 SMOKE.n_unseen_bodies)
-    sw.policy_path(res, "smoke", "Walker-v0", "hm-d", 0, finetune=True).write_bytes(b"policy")
+    policy_path(res, "smoke", "Walker-v0", "hm-d", 0, finetune=True).write_bytes(b"policy")
     plan = sw.plan_chain("Walker-v0", "hm-d", 0, SMOKE, ["train", "transfer"], res, ck)
     assert plan.run == [] and plan.skipped == ["train", "transfer"] and plan.seconds == 0
     plan = sw.plan_chain("Walker-v0", "hm-d", 0, SMOKE, ["train", "transfer"], res, ck, rerun=True)
