@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from hmlib import morphology as M
 from hmlib.models import METHODS, build, relation_layout
 from hmlib.models.common import TypedLinear, split_sorted
+from hmlib.models.graph import TypeGroups
 
 torch.set_num_threads(1)
 HM = ("hm-d", "hm-n", "hm-nd")
@@ -265,7 +266,7 @@ def test_typed_linear_equals_per_row_loop():
     perm = torch.argsort(types, stable=True)
     inv = torch.argsort(perm)
     counts = torch.bincount(types, minlength=5).tolist()
-    y = lin.sorted_forward(split_sorted(x, perm, counts))[inv]
+    y = lin.sorted_forward(split_sorted(x, TypeGroups(perm, inv, counts, None)))[inv]
     for i in range(40):
         t = int(types[i])
         ref = torch.zeros(16) if lin.row[t] < 0 else x[i] @ lin.weight[lin.row[t]] + lin.bias[lin.row[t]]
@@ -463,3 +464,48 @@ def test_bf16_precision_keeps_float32_interface_and_parameters(method):
     with pytest.raises(ValueError, match="precision"):
         ac.set_precision("fp16")
 
+
+
+def test_padded_type_groups_round_trip():
+    m = build("hm-d", 2)
+    g = m.graphs(_bodies())[[0, 1, 2, 3, 2, 1]]
+    plain, padded = g.type_groups(), g.type_groups(8)
+    assert plain.pad is None and all(c % 8 == 0 for c in padded.counts)
+    assert [(-(-n // 8)) * 8 for n in plain.counts] == padded.counts
+    assert len(padded.perm) - len(padded.pad) == g.types.numel() == len(padded.inv)
+    is_pad = torch.zeros(len(padded.perm), dtype=torch.bool)
+    is_pad[padded.pad] = True
+    x = torch.randn(g.types.numel(), 3, requires_grad=True)
+    segs = split_sorted(x, padded)
+    sorted_types = torch.cat([g.types.reshape(-1)[padded.perm][s] for s in
+                              torch.arange(len(padded.perm)).split(padded.counts)])
+    for t, seg_idx in enumerate(torch.arange(len(padded.perm)).split(padded.counts)):
+        real = seg_idx[~is_pad[seg_idx]]
+        assert (sorted_types[real] == t).all()             # every real row sits in its type's segment
+    from hmlib.models.common import unsort
+    y = unsort(torch.cat(segs) * 2, padded)
+    assert torch.equal(y, x * 2)
+    y.sum().backward()
+    assert torch.equal(x.grad, torch.full_like(x, 2.0))  # pad rows (copies of row 0) send back nothing
+
+
+@pytest.mark.parametrize("method", HM)
+def test_shape_padding_changes_no_number(method, monkeypatch):
+    """The bf16 path pads type segments (fixed matmul shapes); forced in fp32, outputs and
+    gradients equal the unpadded ones."""
+    import hmlib.models.hgt as hgt
+
+    g_idx = [0, 1, 2, 3, 2, 1]
+    out = {}
+    for bucket in (1, 16):
+        monkeypatch.setattr(hgt, "shape_bucket", lambda dtype, b=bucket: b)
+        torch.manual_seed(3)
+        m = build(method, 2)
+        g = m.graphs(_bodies())[g_idx]
+        nodes, glob = _inputs(len(g_idx))
+        lp, _, v = m.evaluate_actions(nodes, glob, g, torch.ones(len(g_idx), 25))
+        (v.pow(2).mean() - lp.mean()).backward()
+        out[bucket] = (lp.detach(), v.detach(), [p.grad.clone() for p in m.parameters()])
+    assert torch.allclose(out[1][0], out[16][0], atol=1e-5) and torch.allclose(out[1][1], out[16][1], atol=1e-5)
+    for a, b in zip(out[1][2], out[16][2]):
+        assert torch.allclose(a, b, atol=1e-6, rtol=1e-4)

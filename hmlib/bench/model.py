@@ -2,7 +2,8 @@
 
 ``python -m hmlib bench model --method hm-d --batch 170 [--precision fp32|bf16|both]``:
 train_samples_per_s (forward + backward + grad clip + Adam step of actor and critic, a PPO-style
-loss, minibatches that mix bodies) and infer_samples_per_s (actor + critic forward, no grad, batch
+loss, minibatches that mix bodies, a fresh mix every step as PPO's shuffled minibatches are, so
+the per-type row counts change from step to step) and infer_samples_per_s (actor + critic forward, no grad, batch
 ``--infer-batch`` = 240); the last line is one JSON object with its ``precision``. ``both``
 measures fp32 and bf16 side by side in one process (the same weights and data, ``--repeats``
 rounds alternating the two, medians), prints one JSON line per precision, and ends with the bf16
@@ -112,15 +113,13 @@ def bench_rows(method: str, batch: int = 170, infer_batch: int = 240, global_dim
         return (torch.randn(n, 25, 8).to(dev), torch.randn(n, global_dim).to(dev),
                 torch.as_tensor(ids, device=dev) if dev.type != "cpu" else ids)
 
-    train_data = [data(batch) for _ in range(4)]
+    nodes, glob, _ = data(batch)
     actions = torch.randn(batch, 25).to(dev)
     adv, ret = torch.randn(batch).to(dev), torch.randn(batch).to(dev)
-    state = {"i": 0}
 
     def train_step() -> None:
-        nodes, glob, ids = train_data[state["i"] % 4]
-        state["i"] += 1
-        g = graphs[ids]
+        ids = gen.integers(0, bodies, batch)   # a new body mix: new per-type row counts
+        g = graphs[torch.as_tensor(ids, device=dev) if dev.type != "cpu" else ids]
         lp, ent, v = ac.evaluate_actions(nodes, glob, g, actions)
         loss = -(lp * adv).mean() + 0.5 * (v - ret).pow(2).mean() - 0.0 * ent.mean()
         opt.zero_grad(set_to_none=True)

@@ -14,6 +14,19 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hmlib.models.graph import TypeGroups
+
+
+SHAPE_BUCKET: int = 64
+"""Rows per type segment are padded to a multiple of this in bfloat16 / float16 (see
+:class:`hmlib.models.graph.TypeGroups`: oneDNN builds a kernel per new matmul shape)."""
+
+
+def shape_bucket(dtype: torch.dtype) -> int:
+    """``pad_to`` of :meth:`GraphBatch.type_groups` for a compute dtype: :data:`SHAPE_BUCKET` in
+    bfloat16 / float16, 1 (no padding, the numbers of before) in float32 / float64."""
+    return SHAPE_BUCKET if dtype in (torch.bfloat16, torch.float16) else 1
+
 
 def cast(p: torch.Tensor | None, dtype: torch.dtype) -> torch.Tensor | None:
     """``p`` in ``dtype`` (differentiable; ``p`` itself when it already is)."""
@@ -92,39 +105,45 @@ class TypedLinear(nn.Module):
 
 
 class _GatherRows(torch.autograd.Function):
-    """``x.index_select(0, idx)`` for a permutation ``idx`` whose inverse ``inv`` is known: the
-    backward is the gather by ``inv`` (the same numbers as index_select's scatter-add backward,
-    without its zero-fill and scatter)."""
+    """``x.index_select(0, idx)`` whose backward is the gather ``grad.index_select(0, back)`` with
+    the rows ``back_zero`` (indices) set to 0: the same numbers as index_select's scatter-add backward
+    when ``idx`` is a permutation (``back`` its inverse), or a type-sorted layout with padding
+    (:class:`hmlib.models.graph.TypeGroups`), without its zero-fill and scatter."""
 
     @staticmethod
-    def forward(ctx: Any, x: torch.Tensor, idx: torch.Tensor, inv: torch.Tensor) -> torch.Tensor:
-        ctx.save_for_backward(inv)
+    def forward(ctx: Any, x: torch.Tensor, idx: torch.Tensor, back: torch.Tensor,
+                back_zero: torch.Tensor | None) -> torch.Tensor:
+        ctx.save_for_backward(back, back_zero)
         return x.index_select(0, idx)
 
     @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None, None]:
-        (inv,) = ctx.saved_tensors
-        return grad.index_select(0, inv), None, None
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None, None, None]:
+        back, back_zero = ctx.saved_tensors
+        g = grad.index_select(0, back)
+        if back_zero is not None:
+            g.index_fill_(0, back_zero, 0)
+        return g, None, None, None
 
 
-def permute_rows(x: torch.Tensor, idx: torch.Tensor, inv: torch.Tensor) -> torch.Tensor:
-    """Rows of ``x`` [N, ...] in the order of the permutation ``idx`` [N] (``inv`` its inverse)."""
+def permute_rows(x: torch.Tensor, idx: torch.Tensor, back: torch.Tensor,
+                 back_zero: torch.Tensor | None = None) -> torch.Tensor:
+    """Rows ``idx`` of ``x`` [N, ...]; the gradient is gathered back by ``back`` (rows of
+    ``back_zero`` get none): see :class:`_GatherRows`."""
     if torch.is_grad_enabled() and x.requires_grad:
-        return _GatherRows.apply(x, idx, inv)
+        return _GatherRows.apply(x, idx, back, back_zero)
     return x.index_select(0, idx)
 
 
-def split_sorted(x_flat: torch.Tensor, perm: torch.Tensor, counts: list[int],
-                 inv: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
-    """Rows of ``x_flat`` [N, ...] in type-sorted order, split into per-type segments (views);
-    (perm, inv, counts) = ``GraphBatch.type_groups()`` (with ``inv`` the backward is a gather)."""
-    rows = x_flat.index_select(0, perm) if inv is None else permute_rows(x_flat, perm, inv)
-    return rows.split(counts, 0)
+def split_sorted(x_flat: torch.Tensor, groups: TypeGroups) -> tuple[torch.Tensor, ...]:
+    """Rows of ``x_flat`` [N, ...] in type-sorted order (padding rows included), split into
+    per-type segments (views); ``groups`` = ``GraphBatch.type_groups(pad_to)``."""
+    return permute_rows(x_flat, groups.perm, groups.inv).split(groups.counts, 0)
 
 
-def unsort(x_sorted: torch.Tensor, perm: torch.Tensor, inv: torch.Tensor) -> torch.Tensor:
-    """Type-sorted rows [N, ...] back in the batch's cell order (inverse of :func:`split_sorted`)."""
-    return permute_rows(x_sorted, inv, perm)
+def unsort(x_sorted: torch.Tensor, groups: TypeGroups) -> torch.Tensor:
+    """Type-sorted rows [N', ...] back in the batch's cell order [N, ...] (padding rows dropped;
+    the inverse of :func:`split_sorted`)."""
+    return permute_rows(x_sorted, groups.inv, groups.perm, groups.pad)
 
 
 def mlp(sizes: Sequence[int], act: type[nn.Module] = nn.ReLU, final_act: bool = False) -> nn.Sequential:

@@ -18,7 +18,7 @@ minibatch share them.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -68,6 +68,22 @@ def relation_layout(kind: str, neighbourhood: int = 4, convention: str = "empty-
                           int(space.max()) + 1, len(set(rows)) == 1)
 
 
+class TypeGroups(NamedTuple):
+    """The type-sorted layout of a batch's flattened [N = B * C] cells.
+
+    perm:   [N'] flat row at each sorted position (N' = N, or more with padding: pad rows read row 0)
+    inv:    [N]  sorted position of each flat row
+    counts: rows per type 0..4 in the sorted layout (a multiple of ``pad_to`` when padded)
+    pad:    [P] the padding positions (P = N' - N); None without padding.
+    Padding keeps the row counts of per-type matmuls to a few sizes: oneDNN's bf16 matmuls build
+    a kernel per new shape (an addmm of varying rows cost 6.3 ms against 0.19 ms for a repeated one
+    on this CPU), which made random PPO minibatches ~45% slower than repeated ones."""
+    perm: torch.Tensor
+    inv: torch.Tensor
+    counts: list[int]
+    pad: torch.Tensor | None
+
+
 def _as_index(idx: Any, n: int) -> torch.Tensor:
     if isinstance(idx, slice):
         return torch.arange(n)[idx]
@@ -114,17 +130,34 @@ class GraphBatch:
         return self._map(lambda t: t.to(device))
 
     # ---- lazily derived, cached -------------------------------------------------------------
-    def type_groups(self) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
-        """Type-sorted order of the flattened [B * C] cells: (perm, inverse perm, counts per type
-        0..4). ``x.flatten(0, 1)[perm]`` lists type-0 cells first, then type 1, ..."""
-        if "groups" not in self._cache:
+    def type_groups(self, pad_to: int = 1) -> TypeGroups:
+        """Type-sorted order of the flattened [B * C] cells (see :class:`TypeGroups`):
+        ``x.flatten(0, 1)[perm]`` lists type-0 cells first, then type 1, ...; with ``pad_to`` > 1
+        each type's segment is padded to a multiple of ``pad_to`` rows."""
+        key = f"groups-{pad_to}"
+        if key not in self._cache:
+            if pad_to < 1:
+                raise ValueError(f"pad_to must be >= 1, got {pad_to}")
             flat = self.types.reshape(-1)
             perm = torch.argsort(flat, stable=True)
-            inv = torch.empty_like(perm)
-            inv[perm] = torch.arange(perm.numel(), device=perm.device)
             counts = torch.bincount(flat, minlength=M.N_TYPES).tolist()
-            self._cache["groups"] = (perm, inv, counts)
-        return self._cache["groups"]
+            if pad_to == 1:
+                inv = torch.empty_like(perm)
+                inv[perm] = torch.arange(perm.numel(), device=perm.device)
+                self._cache[key] = TypeGroups(perm, inv, counts, None)
+            else:
+                padded = [-(-n // pad_to) * pad_to for n in counts]
+                starts = np.cumsum([0] + padded[:-1])
+                pos = torch.cat([torch.arange(n) + int(s0) for n, s0 in zip(counts, starts)]).to(perm.device)
+                perm_pad = torch.zeros(sum(padded), dtype=perm.dtype, device=perm.device)  # pad rows read row 0
+                perm_pad[pos] = perm
+                is_pad = torch.ones(sum(padded), dtype=torch.bool, device=perm.device)
+                is_pad[pos] = False
+                pad = is_pad.nonzero().flatten()
+                inv = torch.empty_like(perm)
+                inv[perm] = pos
+                self._cache[key] = TypeGroups(perm_pad, inv, padded, pad)
+        return self._cache[key]
 
     def slot_mask(self) -> torch.Tensor:
         """[B, C, S] bool: neighbour slot k of target t carries an edge."""

@@ -34,8 +34,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from hmlib import morphology as M
-from hmlib.models.common import Decoder, LayerNorm, TypedLinear, cast, mlp, split_sorted, unsort
-from hmlib.models.graph import CELLS, GraphBatch, RelationLayout, slot_neighbours
+from hmlib.models.common import Decoder, LayerNorm, TypedLinear, cast, mlp, shape_bucket, split_sorted, unsort
+from hmlib.models.graph import CELLS, GraphBatch, RelationLayout, TypeGroups, slot_neighbours
 
 
 def slot_softmax(scores: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -145,11 +145,10 @@ class HGTLayer(nn.Module):
         """x: [B, C, d] -> ([B, C, d], attention [B, h, C, C] or None)."""
         b, c, d = x.shape
         h, dk, n_slots, n_ctx = self.h, self.dk, self.nbr.shape[1], self.n_ctx
-        groups = g.type_groups()
-        perm, inv, counts = groups
-        xs = split_sorted(x.reshape(b * c, d), perm, counts, inv)
+        groups = g.type_groups(shape_bucket(x.dtype))
+        xs = split_sorted(x.reshape(b * c, d), groups)
         kvq_sorted = self._kvq(xs)
-        kvq = unsort(kvq_sorted, perm, inv).view(b, c, 3, h, dk)
+        kvq = unsort(kvq_sorted, groups).view(b, c, 3, h, dk)
         kh, vh, qh = kvq.permute(2, 0, 3, 1, 4).contiguous().unbind(0)      # [B, h, C, dk] each
         # scores: one dense q k^T per (sample, head) (25 x 25, cheap), read at the S neighbour slots
         sd = qh @ kh.transpose(-1, -2)                                       # [B, h, C, C]
@@ -160,15 +159,15 @@ class HGTLayer(nn.Module):
         if self.target_side:
             aggs = self._aggregate_target_side(alpha, kvq, g, groups)
         else:
-            aggs = split_sorted(F.gelu(self._aggregate_source_side(alpha, vh, kvq_sorted, g, groups)), perm, counts, inv)
-        upd = unsort(self.out.sorted_forward(aggs), perm, inv).view(b, c, d)  # 0 for non-targets
+            aggs = split_sorted(F.gelu(self._aggregate_source_side(alpha, vh, kvq_sorted, g, groups)), groups)
+        upd = unsort(self.out.sorted_forward(aggs), groups).view(b, c, d)  # 0 for non-targets
         attn = None
         if return_attn:  # dense [B, h, C, C]: row = target, column = source
             attn = alpha.new_zeros(b, h, c, c).scatter_add(3, nbr0, alpha)
         return x + upd, attn
 
     def _aggregate_source_side(self, alpha: torch.Tensor, vh: torch.Tensor, kvq_sorted: torch.Tensor,
-                               g: GraphBatch, groups: tuple) -> torch.Tensor:
+                               g: GraphBatch, groups: TypeGroups) -> torch.Tensor:
         """sum_s alpha_ts E[edge(t, s)] v_s with the messages formed per source: [B*C, d]."""
         b, h, c, n_slots = alpha.shape
         d, dk, n_ctx = self.d, self.dk, self.n_ctx
@@ -178,7 +177,7 @@ class HGTLayer(nn.Module):
             m = vh @ (e[0] if e.shape[0] == 1 else e.unsqueeze(0))           # [B, h, C, n_ctx*dk]
         else:
             parts = []
-            for sigma, seg in enumerate(kvq_sorted.split(groups[2], 0)):
+            for sigma, seg in enumerate(kvq_sorted.split(groups.counts, 0)):
                 n = seg.shape[0]
                 if n == 0:
                     continue
@@ -191,7 +190,7 @@ class HGTLayer(nn.Module):
                     parts.append((v.reshape(n * h, dk) @ e[0]).view(n, h, n_ctx * dk))
                 else:
                     parts.append((v.transpose(0, 1) @ e).transpose(0, 1))
-            m = unsort(torch.cat(parts, 0), *groups[:2]).view(b, c, h, n_ctx * dk).transpose(1, 2)
+            m = unsort(torch.cat(parts, 0), groups).view(b, c, h, n_ctx * dk).transpose(1, 2)
         m = m.reshape(b, h, c * n_ctx, dk)
         # aggregation: relation-split attention [B, h, C, C * n_ctx] @ messages
         cols = self._columns(g).unsqueeze(1).expand(b, h, c, n_slots)
@@ -199,18 +198,17 @@ class HGTLayer(nn.Module):
         return (a_rel @ m).transpose(1, 2).reshape(b * c, d)                 # [B*C, d]
 
     def _aggregate_target_side(self, alpha: torch.Tensor, kvq: torch.Tensor, g: GraphBatch,
-                               groups: tuple) -> tuple[torch.Tensor, ...]:
+                               groups: TypeGroups) -> tuple[torch.Tensor, ...]:
         """The same aggregate, GELU applied, per target type in type-sorted order: each target
         bins alpha * v of its slots by local edge type (RelationLayout) and applies its type's
         stacked [R * d_k, d_k] message matrices. Cheaper when sources have many contexts (ND)."""
         b, h, c, n_slots = alpha.shape
         d, dk, r = self.d, self.dk, self.layout.n_local
-        perm, inv, counts = groups
         v_ext = F.pad(kvq[:, :, 1], (0, 0, 0, 0, 0, 1))                      # [B, C + 1, h, dk]
         v_n = v_ext.index_select(1, self.nbr.view(-1)).view(b, c, n_slots, h, dk)
         u = alpha.permute(0, 2, 3, 1).contiguous().unsqueeze(-1) * v_n       # [B, C, S, h, dk]
-        us = split_sorted(u.view(b * c, n_slots, h, dk), perm, counts, inv)
-        rels = split_sorted(g.slot_rel.reshape(b * c, n_slots), perm, counts)
+        us = split_sorted(u.view(b * c, n_slots, h, dk), groups)
+        rels = split_sorted(g.slot_rel.reshape(b * c, n_slots), groups)
         out = []
         for tau, (seg, rel) in enumerate(zip(us, rels)):
             n = seg.shape[0]
@@ -251,9 +249,9 @@ class HeteroMorpheus(nn.Module):
         """Node states after the layers and LayerNorm [B, C, d]; attention per layer; states per
         layer (input embedding first, before the norm)."""
         b, c, f = nodes.shape
-        perm, inv, counts = g.type_groups()
-        x = torch.tanh(self.encoder.sorted_forward(split_sorted(nodes.reshape(b * c, f), perm, counts, inv)))
-        x = self.drop(unsort(x, perm, inv).view(b, c, -1) + cast(self.pos, x.dtype))
+        groups = g.type_groups(shape_bucket(nodes.dtype))
+        x = torch.tanh(self.encoder.sorted_forward(split_sorted(nodes.reshape(b * c, f), groups)))
+        x = self.drop(unsort(x, groups).view(b, c, -1) + cast(self.pos, x.dtype))
         attn, states = [], [x] if return_states else []
         for layer in self.layers:
             x, a = layer(x, g, return_attn)
