@@ -167,3 +167,19 @@ def test_bench_learning_runs_the_three_runs_and_plots(tmp_path, capsys):
     det = out["deterministic"]
     assert det["iterations"] == [0, 2] and len(det["bf16_seed0"]) == 2 and isinstance(det["all_inside"], bool)
     assert main(args + ["--plot-only"]) == 0          # complete runs are read, not rerun
+
+
+def test_within_spread_checks_each_seed_and_the_seed_mean():
+    import pandas as pd
+
+    from hmlib.bench.learning import within_spread
+
+    rows = [("fp32", 0, 0, 1.0), ("fp32", 1, 0, 2.0), ("fp32", 0, 10, 3.0), ("fp32", 1, 10, 5.0),
+            ("bf16", 0, 0, 0.4), ("bf16", 1, 0, 2.2), ("bf16", 0, 10, 2.5), ("bf16", 1, 10, 6.9)]
+    cv = pd.DataFrame(rows, columns=["precision", "seed", "iteration", "deterministic"])
+    out = within_spread(cv, "deterministic")
+    assert out["fp32_min"] == [1.0, 3.0] and out["fp32_max"] == [2.0, 5.0]
+    assert out["inside_band_seed0"] == [False, True]      # 0.4 < 1.0 - 0.5; 2.5 >= 3.0 - 1.0
+    assert out["inside_band_seed1"] == [True, False]      # 6.9 > 5.0 + 1.0
+    assert not out["all_inside"]
+    assert out["bf16_mean"] == [1.3, 4.7] and out["mean_inside_band"] == [True, True]

@@ -9,8 +9,9 @@ there are not rerun (resumable: an interrupted run continues from its checkpoint
 the mean evaluation return over the training bodies against the iteration (both metrics) to
 ``figures/precision_check.{png,svg}`` and prints, as its last line, one JSON object: per run and
 evaluation the mean deterministic and stochastic returns, and whether the bf16 curve lies within
-the fp32 seed-to-seed band (each bf16 seed at every evaluation, with a margin of that band's
-width / 2).
+the fp32 seed-to-seed band: each bf16 seed at every evaluation, with a margin of that band's
+width / 2 (``inside_band_seed<S>``, ``all_inside``), and the mean over the bf16 seeds, without
+margin (``bf16_mean``, ``mean_inside_band``).
 """
 from __future__ import annotations
 
@@ -53,7 +54,8 @@ def curves(results_dir: str | Path, task: str, method: str, profile: str) -> Any
 
 
 def within_spread(cv: Any, metric: str) -> dict[str, Any]:
-    """Each bf16 seed against the band spanned by the fp32 seeds at every common iteration."""
+    """Each bf16 seed (with a margin of half the band's width) and the mean over the bf16 seeds
+    (no margin) against the band spanned by the fp32 seeds at every common iteration."""
     f = cv[cv["precision"] == "fp32"].pivot(index="iteration", columns="seed", values=metric)
     b = cv[cv["precision"] == "bf16"].pivot(index="iteration", columns="seed", values=metric)
     its = [i for i in b.index if i in f.index and f.loc[i].notna().all() and b.loc[i].notna().all()]
@@ -68,6 +70,9 @@ def within_spread(cv: Any, metric: str) -> dict[str, Any]:
         out[f"inside_band_seed{seed}"] = inside
         inside_all &= all(inside)
     out["all_inside"] = inside_all
+    mean = b.loc[its].mean(axis=1)
+    out["bf16_mean"] = [round(float(mean[i]), 4) for i in its]
+    out["mean_inside_band"] = [bool(lo[i] <= mean[i] <= hi[i]) for i in its]
     return out
 
 
