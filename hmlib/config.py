@@ -218,10 +218,11 @@ OVERRIDE_SEP = "+"
 # training bodies), Walker-v0, 1 thread unless noted. MEASURED, not modelled: rerun
 #   python -m hmlib bench train --profile P --method M --threads 1     (seconds_per_iteration, eval_s)
 # on an idle machine and update the row. quick: idle 2-core x86-64 VM, 2026-12-14, measured when these
-# settings were called `cpu` (README "Profiles"). cpu and paper hm-d: 238.5 s per iteration, bf16 (what
+# settings were called `cpu` (README "Profiles"). cpu and paper hm-d: 187.9 s per iteration, bf16 (what
 # their precision "auto" resolves to on this CPU), 1 thread: `bench train --profile paper --method hm-d
-# --threads 1 --no-eval --precision both --timed-epochs 1`, idle 2-core VM, 2026-12-16 (fp32: 341.6 s;
-# with 2 threads fp32 267.5 s, bf16 291.0 s); the two profiles share the paper's iteration; their
+# --threads 1 --no-eval --precision both --timed-epochs 1`, idle 2-core VM, 2026-12-16 12:20 UTC, with
+# the bf16 shape padding (fp32 in the same run: 279.7 s; before the padding bf16 238.5 s, fp32 341.6 s;
+# with 2 threads then fp32 267.5 s, bf16 291.0 s); the two profiles share the paper's iteration; their
 # evaluation is quick's (same bodies, same episode length). smoke amorpheus: wall_s of the test runs (tests/test_sweep.py, 1 thread,
 # loaded 2-core VM, 2026-12-16; 3 bodies, evaluation capped at 20 steps: 0.4 s, i.e. 2.0 s per 15 bodies).
 # A (profile, method) missing here is estimated from the profile's hm-d row scaled by the method's
@@ -232,8 +233,8 @@ MEASURED_COST: dict[tuple[str, str], tuple[float, float]] = {
     ("quick", "hm-n"): (20.4, 5.4),
     ("quick", "metamorph"): (50.1, 8.4),
     ("quick", "amorpheus"): (14.5, 3.9),
-    ("cpu", "hm-d"): (238.5, 4.5),
-    ("paper", "hm-d"): (238.5, 4.5),
+    ("cpu", "hm-d"): (187.9, 4.5),
+    ("paper", "hm-d"): (187.9, 4.5),
     ("smoke", "amorpheus"): (0.4, 2.0),
 }
 #: the profile whose rows give the methods' cost ratios (every method measured)

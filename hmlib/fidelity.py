@@ -118,7 +118,8 @@ def plot_fidelity(cv: pd.DataFrame, paper: pd.DataFrame, task: str, method: str,
     runs = list(cv.groupby(["profile", "seed"], sort=True).groups) if len(cv) else []
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     x_max = float(cv["iteration"].max()) if len(cv) else 100.0
-    p = paper[paper["iteration"] <= max(x_max, 50.0)]
+    beyond = paper.loc[paper["iteration"] >= x_max, "iteration"]   # up to its first point past our last
+    p = paper[paper["iteration"] <= (float(beyond.min()) if len(beyond) else x_max)]
     for ax, metric in zip(axes, METRICS):
         for k, (profile, seed) in enumerate(runs):
             r = cv[(cv["profile"] == profile) & (cv["seed"] == seed)].sort_values("iteration")
