@@ -458,10 +458,9 @@ def _complete_in_results(stage: _Stage, results_dir: str | Path, kind: str, prof
     committed rows with a rerun's."""
     if overwrite or stage.latest.exists() or not rows_complete(results_dir, kind, task, method, seed, prof, robots):
         return False
-    what = "train" if kind == "train" else "transfer"
     policy = "" if policy_exported(results_dir, prof.name, task, method, seed, kind == "transfer", robots) else \
         " Its policy file is missing and cannot be exported without the checkpoint."
-    print(f"{what} {task} {method} seed{seed} ({prof.name}, {robots} robots) is complete in {stage.csv_path} "
+    print(f"{kind} {task} {method} seed{seed} ({prof.name}, {robots} robots) is complete in {stage.csv_path} "
           f"(no checkpoint here): nothing to do.{policy} --overwrite starts it over (rewrites its rows).")
     return True
 

@@ -27,7 +27,8 @@ from typing import Any, Sequence
 import pandas as pd
 
 from hmlib.config import REDUCED_PROFILES, base_profile_name
-from hmlib.results import load_paper_curves, paper_at, per_seed_curves, read_results, read_stats, to_markdown
+from hmlib.results import (load_paper_curves, paper_at, paper_through, per_seed_curves, read_results, read_stats,
+                           to_markdown)
 
 GATE_ITERATION: int = 50
 GATE_FRACTION: float = 0.5
@@ -118,8 +119,7 @@ def plot_fidelity(cv: pd.DataFrame, paper: pd.DataFrame, task: str, method: str,
     runs = list(cv.groupby(["profile", "seed"], sort=True).groups) if len(cv) else []
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     x_max = float(cv["iteration"].max()) if len(cv) else 100.0
-    beyond = paper.loc[paper["iteration"] >= x_max, "iteration"]   # up to its first point past our last
-    p = paper[paper["iteration"] <= (float(beyond.min()) if len(beyond) else x_max)]
+    p = paper_through(paper, x_max)
     for ax, metric in zip(axes, METRICS):
         for k, (profile, seed) in enumerate(runs):
             r = cv[(cv["profile"] == profile) & (cv["seed"] == seed)].sort_values("iteration")

@@ -15,7 +15,7 @@ import pandas as pd
 
 import hmlib
 from hmlib import TASKS
-from hmlib.results import METHOD_COLORS, METHOD_LABELS, METRICS, PROJECT_ROOT, AttentionRun, stable_rank
+from hmlib.results import METHOD_COLORS, METHOD_LABELS, METRICS, PROJECT_ROOT, AttentionRun, paper_through, stable_rank
 
 
 # --------------------------------------------------------------------------- figures
@@ -99,11 +99,8 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
                 handles[(method, rset)] = h
             if paper is not None:
                 p = paper[(paper["task"] == task) & (paper["method"] == method)].sort_values("iteration")
-                if len(p) and paper_x == "iteration" and ours_max > 0:
-                    # on the paper's own iterations, up to its first digitised point past our last one
-                    past = p["iteration"][p["iteration"] >= ours_max]
-                    if len(past):
-                        p = p[p["iteration"] <= past.min()]
+                if paper_x == "iteration" and ours_max > 0:
+                    p = paper_through(p, ours_max)   # on the paper's own iterations
                 if len(p):
                     pi = p["iteration"].to_numpy(float)
                     ax.plot(_paper_x(pi, pi.max(), ours_max, paper_x), p["mean_return"], color=color,

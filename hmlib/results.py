@@ -556,6 +556,13 @@ def paper_at(p: pd.DataFrame, iteration: float) -> float:
     return float(np.interp(iteration, x, y))
 
 
+def paper_through(p: pd.DataFrame, last_iteration: float) -> pd.DataFrame:
+    """Rows of the paper's curve ``p`` up to its first digitised point at or past ``last_iteration``
+    (all of them when none is that far): what a partial run of ours is drawn against."""
+    past = p["iteration"][p["iteration"] >= last_iteration]
+    return p[p["iteration"] <= past.min()] if len(past) else p
+
+
 def _final(c: pd.DataFrame) -> tuple[int, pd.Series, float]:
     """(last iteration every seed reached, the per-seed values there, mean over the last 20%)."""
     last = int(c.groupby("seed")["iteration"].max().min())

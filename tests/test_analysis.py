@@ -482,3 +482,10 @@ def test_run_true_makes_the_results_the_notebooks_plot(tmp_path):
     r = R.load_attention(p.results_dir, "Pusher-v0", "hm-d", 0)
     F.save_figure(F.plot_attention_figure(r), p.figures_dir, "fig5")
     assert R.run_missing(p, "train") == []  # second call: nothing missing, the sweep skips it
+
+
+def test_paper_through_stops_at_the_first_point_past_our_last_iteration():
+    p = pd.DataFrame({"iteration": [0, 50, 100, 150], "mean_return": [0.0, 1.0, 2.0, 3.0]})
+    assert list(R.paper_through(p, 70)["iteration"]) == [0, 50, 100]
+    assert list(R.paper_through(p, 50)["iteration"]) == [0, 50]
+    assert list(R.paper_through(p, 400)["iteration"]) == [0, 50, 100, 150]   # none that far: all

@@ -76,8 +76,8 @@ class TypeGroups(NamedTuple):
     counts: rows per type 0..4 in the sorted layout (a multiple of ``pad_to`` when padded)
     pad:    [P] the padding positions (P = N' - N); None without padding.
     Padding keeps the row counts of per-type matmuls to a few sizes: oneDNN's bf16 matmuls build
-    a kernel per new shape (an addmm of varying rows cost 6.3 ms against 0.19 ms for a repeated one
-    on this CPU), which made random PPO minibatches ~45% slower than repeated ones."""
+    a kernel per new shape (an addmm of varying rows cost 2.4-2.7 ms against 0.14-0.16 ms for a
+    repeated one on this CPU, idle), which made random PPO minibatches ~45% slower than repeated ones."""
     perm: torch.Tensor
     inv: torch.Tensor
     counts: list[int]
