@@ -14,6 +14,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("hmlib.experiments", "train one (task, method, seed) run"),
     "transfer": ("hmlib.experiments", "zero-shot + fine-tuning of a trained run on the unseen bodies"),
+    "zeroshot": ("hmlib.experiments", "zero-shot evaluation of a training checkpoint on the unseen bodies"),
     "attention": ("hmlib.experiments", "attention matrices and stable rank over a Pusher rollout"),
     "sweep": ("hmlib.sweep", "the grid of runs: plan, then run here (process pool) or on Slurm (submitit)"),
     "export": ("hmlib.experiments", "write a run's policy file (results/policies/...) from its checkpoint"),

@@ -8,6 +8,11 @@ lives in :mod:`hmlib.sweep`):
   ``eval_stochastic`` is off, with sampled actions as the paper (``eval_return_stochastic``); rows
   appended to ``<results>/train/<task>/<method>/seed<S>.csv``; checkpoints ``latest.pt`` /
   ``best.pt`` under :func:`checkpoint_path` = ``<checkpoints>/<profile>/<robots>/<task>/<method>/seed<S>/``.
+  At each evaluation the same policy is also evaluated zero-shot on the unseen bodies
+  (:mod:`hmlib.zeroshot`; ``zero_shot=False`` / ``--no-zero-shot`` skips it): rows to
+  ``<results>/zeroshot/...`` with the training iteration (the zero-shot curve).
+- :func:`zero_shot`: the same zero-shot evaluation of one checkpoint (latest or best), for runs
+  whose curve lacks it (rows for the checkpoint's iteration).
 - :func:`transfer`: the trained (final) policy evaluated zero-shot on the unseen bodies (iteration 0,
   no update, frozen observation statistics; with node_stats="body" the unseen bodies' own
   statistics are first gathered from a rollout of the frozen policy), then fine-tuned on them
@@ -108,6 +113,12 @@ def checkpoint_path(checkpoint_dir: str | Path, profile: str, task: str, method:
 
 def _derived_seed(*parts: int) -> int:
     return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0])
+
+
+def _unseen_seeds(seed: int) -> tuple[int, int]:
+    """(env seed, statistics-rollout seed) of the unseen bodies: the fine-tuning envs' seed and the
+    seed of the rollout that gathers their per-body statistics (transfer and zero-shot share them)."""
+    return _derived_seed(seed, 2) % (2 ** 31), _derived_seed(seed, 3) % (2 ** 31)
 
 
 # ----------------------------------------------------------------------------- files
@@ -281,6 +292,20 @@ def _make_evaluator(task: str, bodies: Sequence[np.ndarray], profile: Profile, t
                           threads=threads, device=device)
 
 
+def _zero_shot_evaluator(task: str, profile: Profile, seed: int, robots: str, threads: int,
+                         device: str = "cpu") -> Any:
+    """The run's zero-shot evaluation on its unseen bodies (:class:`hmlib.zeroshot.ZeroShot`), with
+    the fine-tuning's envs per body and the transfer's seeds, so that the zero-shot of the final
+    policy is the transfer's iteration 0."""
+    from hmlib.zeroshot import ZeroShot
+
+    env_seed, stats_seed = _unseen_seeds(seed)
+    return ZeroShot(task, robot_bodies(task, "unseen", profile.n_unseen_bodies, robots),
+                    copies=profile.finetune_n_envs or profile.ppo.n_envs, n_steps=profile.ppo.n_steps,
+                    env_seed=env_seed, stats_seed=stats_seed, episodes=_eval_episodes(task, profile),
+                    max_steps=profile.eval_max_steps, threads=threads, device=device)
+
+
 def _bodies_tensor(bodies: Sequence[np.ndarray]) -> Any:
     import torch
 
@@ -359,6 +384,7 @@ class _Stage:
     iterations: int
     seed_code: int         # separates env-reset seeds of train and fine-tune
     stats_path: Path       # per-iteration PPO diagnostics (STATS_COLUMNS)
+    zeroshot_path: Path | None = None  # zero-shot rows at each evaluation (train only; None: not measured)
 
 
 def _stats_row(st: Any, ident: dict[str, Any], profile: Profile, stage: _Stage, seed: int) -> dict[str, Any]:
@@ -372,9 +398,23 @@ def _stats_row(st: Any, ident: dict[str, Any], profile: Profile, stage: _Stage, 
                 version=hmlib.__version__)
 
 
+def _eval_rows(ident: dict[str, Any], profile: Profile, seed: int, phase: str, split: str, it: int,
+               env_steps: int, det: np.ndarray, stoch: np.ndarray | None, wall_s: float) -> list[dict[str, Any]]:
+    """The :data:`RESULT_COLUMNS` rows of one evaluation: det / stoch [n_bodies] (stoch None: not measured)."""
+    return [dict(task=ident["task"], method=ident["method"], seed=seed, profile=profile.name,
+                 robots=ident["robots"], phase=phase, iteration=it, env_steps=env_steps, body=b,
+                 split=split, eval_return=repr(float(det[b])),
+                 eval_return_stochastic="" if stoch is None else repr(float(stoch[b])),
+                 precision=ident["precision"], wall_s=wall_s, version=hmlib.__version__)
+            for b in range(len(det))]
+
+
 def _ppo_loop(stage: _Stage, trainer: Any, evaluator: Any, ident: dict[str, Any], profile: Profile,
-              seed: int, device: str, resume_state: dict[str, Any] | None, progress: bool) -> None:
-    """Evaluate at 0, then iterate; at every boundary: evaluate, append rows, checkpoint, reset envs."""
+              seed: int, device: str, resume_state: dict[str, Any] | None, progress: bool,
+              zero_shot: Any = None) -> None:
+    """Evaluate at 0, then iterate; at every boundary: evaluate (and, with ``zero_shot`` (a
+    :class:`hmlib.zeroshot.ZeroShot`), the zero-shot rows to ``stage.zeroshot_path``), append rows,
+    checkpoint, reset envs."""
     from tqdm.auto import tqdm
 
     best_mean, wall0 = -float("inf"), 0.0
@@ -403,14 +443,15 @@ def _ppo_loop(stage: _Stage, trainer: Any, evaluator: Any, ident: dict[str, Any]
         if profile.ppo.eval_stochastic:  # the paper's protocol; its own generator, not the training RNG
             stoch = evaluator.evaluate(trainer.model, trainer.obs_norm, device, stochastic=True,
                                        iteration=it).mean(axis=1)
+        zs_det = zs_stoch = None
+        if zero_shot is not None:  # its own envs and generators: the training's state is not touched
+            zs_det, zs_stoch = zero_shot.evaluate(trainer.model, trainer.obs_norm, profile.ppo.eval_stochastic)
         w = round(wall(), 3)
-        rows = [dict(task=ident["task"], method=ident["method"], seed=seed, profile=profile.name,
-                     robots=ident["robots"], phase=stage.phase, iteration=it, env_steps=trainer.env_steps, body=b,
-                     split=stage.split, eval_return=repr(float(per_body[b])),
-                     eval_return_stochastic="" if stoch is None else repr(float(stoch[b])),
-                     precision=ident["precision"], wall_s=w, version=hmlib.__version__)
-                for b in range(len(per_body))]
-        _append_rows(stage.csv_path, rows, RESULT_COLUMNS)
+        _append_rows(stage.csv_path, _eval_rows(ident, profile, seed, stage.phase, stage.split, it,
+                                                trainer.env_steps, per_body, stoch, w), RESULT_COLUMNS)
+        if zs_det is not None and stage.zeroshot_path is not None:
+            _append_rows(stage.zeroshot_path, _eval_rows(ident, profile, seed, "zeroshot", "unseen", it,
+                                                         trainer.env_steps, zs_det, zs_stoch, w), RESULT_COLUMNS)
         if pending:
             _append_rows(stage.stats_path, pending, STATS_COLUMNS)
             pending.clear()
@@ -428,6 +469,9 @@ def _ppo_loop(stage: _Stage, trainer: Any, evaluator: Any, ident: dict[str, Any]
                                          complete=complete, eval_mean=mean, best_mean=best_mean, wall_s=wall()))
         bar.set_postfix(eval=f"{mean:.3f}", best=f"{best_mean:.3f}")
         extra = "" if stoch is None else f", stochastic {float(stoch.mean()):.4f}"
+        if zs_det is not None:
+            extra += f"; zero-shot {float(zs_det.mean()):.4f}" + \
+                ("" if zs_stoch is None else f", stochastic {float(zs_stoch.mean()):.4f}")
         tqdm.write(f"[{stage.kind} {ident['task']} {ident['method']} seed{seed} {profile.name} {ident['robots']}] "
                    f"iteration {it}: mean eval return {mean:.4f} ({profile.ppo.eval_select}; best {best_mean:.4f}"
                    f"{extra}), {wall():.0f} s")
@@ -477,11 +521,15 @@ def _prepare_stage(stage: _Stage, ident: dict[str, Any], profile: Profile, resum
                              "--resume to continue it or --overwrite to start over")
         state = load_checkpoint(stage.latest)
         _check_identity(state, ident, stage.latest)
-        for path, columns in ((stage.csv_path, RESULT_COLUMNS), (stage.stats_path, STATS_COLUMNS)):
-            _keep_rows(path, profile.name, ident["robots"], int(state["iteration"]), columns)
+        for path, columns in ((stage.csv_path, RESULT_COLUMNS), (stage.stats_path, STATS_COLUMNS),
+                              (stage.zeroshot_path, RESULT_COLUMNS)):
+            if path is not None:
+                _keep_rows(path, profile.name, ident["robots"], int(state["iteration"]), columns)
         return state
     dropped = _keep_rows(stage.csv_path, profile.name, ident["robots"], -1)
     _keep_rows(stage.stats_path, profile.name, ident["robots"], -1, STATS_COLUMNS)
+    if stage.zeroshot_path is not None:
+        _keep_rows(stage.zeroshot_path, profile.name, ident["robots"], -1)
     if dropped:
         print(f"{stage.kind} starts over (no checkpoint {stage.latest} to resume from): the {dropped} rows of "
               f"this run in {stage.csv_path} are rewritten as it goes")
@@ -534,8 +582,12 @@ def rows_complete(results_dir: str | Path, kind: str, task: str, method: str, se
 def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_dir: str | Path = "results",
           checkpoint_dir: str | Path = "checkpoints", resume: bool = False, overwrite: bool = False,
           threads: int | None = None, device: str = "cpu", progress: bool = True,
-          iterations: int | None = None, robots: str | None = None, overrides: Any = None) -> Path:
+          iterations: int | None = None, robots: str | None = None, overrides: Any = None,
+          zero_shot: bool = True) -> Path:
     """Train one (task, method, seed) run at ``profile``; returns the results CSV path.
+
+    ``zero_shot``: also evaluate the policy on the unseen bodies at every evaluation (rows to
+    ``<results>/zeroshot/``, :mod:`hmlib.zeroshot`; it does not change the training's numbers).
 
     ``iterations`` overrides the profile's training length (it becomes part of the run's config).
     ``robots``: "paper" | "hmlib" | None (the task's default: paper where it has one). ``overrides``:
@@ -550,7 +602,8 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
     ck = checkpoint_path(checkpoint_dir, prof.name, task, method, seed, robots)
     stage = _Stage("train", "train", "train", result_path(results_dir, "train", task, method, seed),
                    ck / "latest.pt", ck / "best.pt", ck / "train.json", prof.iterations, 1,
-                   stats_path(results_dir, "train", task, method, seed))
+                   stats_path(results_dir, "train", task, method, seed),
+                   result_path(results_dir, "zeroshot", task, method, seed) if zero_shot else None)
     st = read_status(stage.status)
     if resume and st and st.get("complete") and stage.latest.exists():
         _check_identity(load_checkpoint(stage.latest), _ident("train", task, method, seed, prof,
@@ -570,10 +623,13 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
     model = build_model(method, env.global_dim, prof.model_overrides).to(device)
     trainer = PPOTrainer(env, model, bodies, prof.ppo, seed=seed, total_iterations=prof.iterations, device=device)
     evaluator = _make_evaluator(task, bodies, prof, n_threads, device)
+    unseen = _zero_shot_evaluator(task, prof, seed, robots, n_threads, device) if zero_shot else None
     try:
-        _ppo_loop(stage, trainer, evaluator, ident, prof, seed, device, state, progress)
+        _ppo_loop(stage, trainer, evaluator, ident, prof, seed, device, state, progress, unseen)
     finally:
         _close(env, evaluator.env)
+        if unseen is not None:
+            unseen.close()
     export_policy(task, method, seed, prof.name, finetune=stage.kind == "finetune", results_dir=results_dir,
                   checkpoint_dir=checkpoint_dir, robots=robots)
     return stage.csv_path
@@ -635,9 +691,10 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     ident["source"] = source
     state = _prepare_stage(stage, ident, prof, resume, overwrite)
     ft_seed = _derived_seed(seed, 2)
-    _seed_everything(ft_seed % (2 ** 31))
+    env_seed, stats_seed = _unseen_seeds(seed)
+    _seed_everything(env_seed)
     copies = prof.finetune_n_envs or prof.ppo.n_envs
-    env = make_vecenv(task, bodies, copies, ft_seed % (2 ** 31), n_threads, arch)
+    env = make_vecenv(task, bodies, copies, env_seed, n_threads, arch)
     model = build_model(method, env.global_dim, prof.model_overrides).to(device)
     model.load_state_dict(trained["trainer"]["model"])
     obs_norm = ObsNormalizer(env.global_dim)
@@ -648,8 +705,7 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     trainer = PPOTrainer(env, model, bodies, prof.ppo, seed=ft_seed, obs_norm=obs_norm, freeze_obs=not per_body,
                          total_iterations=prof.finetune_iterations, device=device)
     if per_body and state is None:  # a resumed run has these statistics in its checkpoint
-        gather_obs_stats(env, model, obs_norm, bodies, prof.ppo.n_steps, _derived_seed(seed, 3) % (2 ** 31),
-                         device)
+        gather_obs_stats(env, model, obs_norm, bodies, prof.ppo.n_steps, stats_seed, device)
     evaluator = _make_evaluator(task, bodies, prof, n_threads, device)
     try:
         _ppo_loop(stage, trainer, evaluator, ident, prof, seed, device, state, progress)
@@ -658,6 +714,60 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     export_policy(task, method, seed, prof.name, finetune=stage.kind == "finetune", results_dir=results_dir,
                   checkpoint_dir=checkpoint_dir, robots=robots)
     return stage.csv_path
+
+
+def zero_shot(task: str, method: str, seed: int = 0, profile: str = "cpu", results_dir: str | Path = "results",
+              checkpoint_dir: str | Path = "checkpoints", source: str = "latest", threads: int | None = None,
+              device: str = "cpu", iterations: int | None = None, robots: str | None = None,
+              overrides: Any = None) -> Path:
+    """Zero-shot evaluation of a training checkpoint (``source``: "latest" or "best") on the unseen
+    bodies, as training does at each evaluation (:mod:`hmlib.zeroshot`); the rows, for the
+    checkpoint's iteration, go to ``<results>/zeroshot/...`` (replacing any of that iteration, profile
+    and robot set). For runs whose zero-shot curve lacks that iteration (trained with
+    ``--no-zero-shot`` or before the curve existed). Returns the CSV path."""
+    import torch
+
+    prof = run_profile(task, method, seed, profile, overrides, iterations)
+    robots = resolve_robots(task, robots)
+    if source not in ("latest", "best"):
+        raise ValueError(f"source must be 'latest' or 'best', got {source!r}")
+    check_device(device)
+    n_threads = _setup_threads(threads, prof)
+    src = checkpoint_path(checkpoint_dir, prof.name, task, method, seed, robots) / f"{source}.pt"
+    if not src.exists():
+        raise ValueError(f"zero-shot needs a training checkpoint: {src} does not exist (run `python -m hmlib train "
+                         f"--task {task} --method {method} --seed {seed} --profile '{prof.name}' --robots {robots}`)")
+    ck = load_checkpoint(src)
+    ident = _ident("train", task, method, seed, prof, robot_bodies(task, "train", prof.n_train_bodies, robots),
+                   robots, device)
+    _check_identity(ck, ident, src)
+    from hmlib.ppo import ObsNormalizer
+
+    unseen = _zero_shot_evaluator(task, prof, seed, robots, n_threads, device)
+    try:
+        model = build_model(method, unseen.evaluator.env.global_dim, prof.model_overrides).to(device)
+        model.load_state_dict(ck["trainer"]["model"])
+        if hasattr(model, "set_precision"):
+            model.set_precision(ident["precision"])
+        obs_norm = ObsNormalizer(unseen.evaluator.env.global_dim)
+        obs_norm.load_state_dict(ck["trainer"]["obs_norm"])
+        with torch.no_grad():
+            det, stoch = unseen.evaluate(model, obs_norm, prof.ppo.eval_stochastic)
+    finally:
+        unseen.close()
+    it = int(ck["iteration"])
+    rows = _eval_rows(ident, prof, seed, "zeroshot", "unseen", it, int(ck["trainer"]["env_steps"]), det, stoch,
+                      round(float(ck.get("wall_s", 0.0)), 3))
+    path = result_path(results_dir, "zeroshot", task, method, seed)
+    with results_lock(path):
+        kept = [r for r in read_rows(path) if r["profile"] != prof.name or r["robots"] != robots
+                or int(r["iteration"]) != it]
+        _rewrite_rows(path, sorted(kept + rows, key=lambda r: (r["profile"], r["robots"], int(r["iteration"]),
+                                                                 int(r["body"]))), RESULT_COLUMNS)
+    extra = "" if stoch is None else f", stochastic {float(stoch.mean()):.4f}"
+    print(f"[zeroshot {task} {method} seed{seed} {prof.name} {robots}] {source}.pt (iteration {it}): mean return "
+          f"{float(det.mean()):.4f}{extra} on {len(det)} unseen bodies -> {path}")
+    return path
 
 
 # ----------------------------------------------------------------------------- exported policies
@@ -890,7 +1000,7 @@ def add_run_arguments(parser: argparse.ArgumentParser, set_note: str = "transfer
 
 
 def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
-    """Options of ``train`` / ``transfer`` / ``attention`` / ``export`` (``sweep``: :mod:`hmlib.sweep`)."""
+    """Options of ``train`` / ``transfer`` / ``zeroshot`` / ``attention`` / ``export`` (``sweep``: :mod:`hmlib.sweep`)."""
     add_run_arguments(parser)
     if command == "export":
         parser.add_argument("--task", required=True, choices=list(hmlib.TASKS))
@@ -911,13 +1021,16 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--seed", type=_nonneg_int, default=0, help="run seed (>= 0)")
     parser.add_argument("--iterations", type=_pos_int, default=None,
                         help="override the profile's training iterations (part of the run's config)")
+    if command == "train":
+        parser.add_argument("--no-zero-shot", action="store_true",
+                            help="skip the zero-shot evaluation on the unseen bodies at each evaluation")
     if command in ("train", "transfer"):
         parser.add_argument("--resume", action="store_true",
                             help="continue from the latest checkpoint if there is one (a complete run is skipped)")
         parser.add_argument("--overwrite", action="store_true", help="discard this profile's checkpoint and rows")
-    if command == "transfer":
+    if command in ("transfer", "zeroshot"):
         parser.add_argument("--source", default="latest", choices=["latest", "best"],
-                            help="trained weights to transfer (default latest = final)")
+                            help="trained weights to evaluate (default latest = final)")
     if command == "attention":
         parser.add_argument("--body", type=_nonneg_int, default=0, help="body index in the split (default 0)")
         parser.add_argument("--split", default="train", choices=["train", "unseen"])
@@ -945,7 +1058,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         if cmd == "train":
             train(args.task, args.method, args.seed, resume=args.resume, overwrite=args.overwrite,
-                  progress=not args.no_progress, **common)
+                  progress=not args.no_progress, zero_shot=not args.no_zero_shot, **common)
+        elif cmd == "zeroshot":
+            zero_shot(args.task, args.method, args.seed, source=args.source, **common)
         elif cmd == "transfer":
             transfer(args.task, args.method, args.seed, resume=args.resume, overwrite=args.overwrite,
                      source=args.source, progress=not args.no_progress, **common)

@@ -6,7 +6,7 @@ When a base profile's setting changes in :mod:`hmlib.config` (say ``cpu``'s obse
 go from ``kind`` to ``body``), the rows and checkpoints made under the old name describe another
 configuration than the name now means. ``relabel`` renames such a profile everywhere a run wrote it:
 
-- the ``profile`` column of ``<results>/{train,transfer,attention}/**/seed<S>.csv`` and of the
+- the ``profile`` column of ``<results>/{train,transfer,zeroshot,attention}/**/seed<S>.csv`` and of the
   diagnostics ``<results>/stats/**/seed<S>.csv`` (rows of other profiles untouched);
 - the attention NPZ's ``profile`` entry;
 - ``<checkpoints>/<from>/`` -> ``<checkpoints>/<to>/``: the profile and the config's name inside every
@@ -47,7 +47,7 @@ class Plan:
 
 
 def _csv_files(results_dir: Path) -> list[Path]:
-    roots = [results_dir / k for k in ("train", "transfer", "attention")]
+    roots = [results_dir / k for k in ("train", "transfer", "zeroshot", "attention")]
     roots += [results_dir / "stats" / k for k in ("train", "transfer")]
     return sorted(p for r in roots if r.is_dir() for p in r.glob("*/*/seed*.csv"))
 

@@ -45,6 +45,7 @@ FALLBACK_PROFILES: tuple[str, ...] = ("smoke", "quick", "cpu", "paper")
 KINDS: dict[str, tuple[str, str]] = {  # kind -> (phase, split)
     "train": ("train", "train"),
     "transfer": ("finetune", "unseen"),
+    "zeroshot": ("zeroshot", "unseen"),  # the frozen policy at each training evaluation (iteration: training's)
 }
 #: columns of a train/transfer CSV, in the order :mod:`hmlib.experiments` writes them
 RESULT_COLUMNS: tuple[str, ...] = (
@@ -253,7 +254,7 @@ def check_params(profile: str, tasks: Any = None, methods: Any = None, seeds: An
 def result_path(results_dir: str | Path, kind: str, task: str, method: str, seed: int, ext: str = "csv") -> Path:
     """``<results_dir>/<kind>/<task>/<method>/seed<seed>.<ext>``."""
     if kind not in (*KINDS, "attention"):
-        raise ValueError(f"unknown results kind {kind!r}; known: train, transfer, attention")
+        raise ValueError(f"unknown results kind {kind!r}; known: {', '.join((*KINDS, 'attention'))}")
     return Path(results_dir) / kind / task / method / f"seed{int(seed)}.{ext}"
 
 
@@ -643,6 +644,50 @@ def at_iterations_table(df: pd.DataFrame, iterations: Sequence[int] = (50, 100),
     return _order(pd.DataFrame(rows, columns=cols))
 
 
+def zero_shot_table(zs: pd.DataFrame, train: pd.DataFrame | None = None,
+                    iterations: Sequence[int] | None = (50, 100)) -> pd.DataFrame:
+    """The zero-shot curve (``zs``: zeroshot rows, the frozen policy on the unseen bodies at each
+    training evaluation) at fixed training iterations (None: every evaluated one), beside the
+    training return at the same iteration (``train``: train rows; optional).
+
+    One row per (task, method, robots, iteration) that at least one seed reached. Columns: task,
+    method, robots, iteration, seeds, zero_shot / zero_shot_std (deterministic, mean and sample std
+    over seeds), zero_shot_stoch / zero_shot_stoch_std (the paper's protocol), train, train_stoch
+    (the training bodies' return at that iteration, the same seeds; NaN without ``train``),
+    stoch_vs_train (zero_shot_stoch / train_stoch: how much of its training return the policy keeps
+    on bodies it never saw)."""
+    cols = ["task", "method", "robots", "iteration", "seeds", "zero_shot", "zero_shot_std", "zero_shot_stoch",
+            "zero_shot_stoch_std", "train", "train_stoch", "stoch_vs_train"]
+    det, sto = per_seed_curves(zs, "deterministic"), per_seed_curves(zs, "stochastic")
+    tdet = per_seed_curves(train, "deterministic") if train is not None else per_seed_curves(zs.iloc[:0])
+    tsto = per_seed_curves(train, "stochastic") if train is not None else per_seed_curves(zs.iloc[:0])
+
+    def pick(c: pd.DataFrame, task: str, method: str, robots: str, it: int, seeds: Iterable[int]) -> pd.Series:
+        m = (c["task"] == task) & (c["method"] == method) & (c["robots"] == robots) & (c["iteration"] == it)
+        return c[m & c["seed"].isin(list(seeds))]["mean_return"]
+
+    rows = []
+    for (task, method, robots), c in det.groupby(["task", "method", "robots"], sort=False):
+        its = sorted(set(c["iteration"])) if iterations is None else list(iterations)
+        for it in its:
+            at = c[c["iteration"] == it]
+            if at.empty:
+                continue
+            seeds = at["seed"].tolist()
+            s_at = pick(sto, task, method, robots, it, seeds)
+            t_at, ts_at = pick(tdet, task, method, robots, it, seeds), pick(tsto, task, method, robots, it, seeds)
+            s_mean = float(s_at.mean()) if len(s_at) else math.nan
+            ts_mean = float(ts_at.mean()) if len(ts_at) else math.nan
+            rows.append(dict(task=task, method=method, robots=robots, iteration=int(it), seeds=len(seeds),
+                             zero_shot=float(at["mean_return"].mean()), zero_shot_std=_std(at["mean_return"]),
+                             zero_shot_stoch=s_mean, zero_shot_stoch_std=_std(s_at) if len(s_at) else math.nan,
+                             train=float(t_at.mean()) if len(t_at) else math.nan, train_stoch=ts_mean,
+                             stoch_vs_train=s_mean / ts_mean if ts_mean and not math.isnan(ts_mean) else math.nan))
+    if not rows:
+        return pd.DataFrame(columns=cols)
+    return _order(pd.DataFrame(rows, columns=cols))
+
+
 def transfer_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> pd.DataFrame:
     """Zero-shot (iteration 0) and fine-tuned (last iteration) returns on the unseen bodies, ours
     (deterministic ``ours_*`` and stochastic ``ours_stoch_*``) vs the paper's (its iteration 0, its
@@ -836,7 +881,7 @@ def run_missing(params: Params, kind: str, *, dry_run: bool = False) -> list[tup
     elif kind in KINDS:
         missing = missing_runs(params, kind)
     else:
-        raise ValueError(f"unknown results kind {kind!r}; known: train, transfer, attention")
+        raise ValueError(f"unknown results kind {kind!r}; known: {', '.join((*KINDS, 'attention'))}")
     if not params.run:
         if missing:
             print(f"run=False: {len(missing)} {kind} run(s) missing; plotting what {params.results_dir} holds")

@@ -242,6 +242,25 @@ def test_at_iterations_table_per_seed_reached_and_paper_interpolated():
     assert R.at_iterations_table(df, (500,)).empty
 
 
+def test_zero_shot_table_beside_the_training_return_of_the_same_seeds():
+    zs = pd.concat([_rows(kind="zeroshot", seed=0, iters=(0, 50, 100)),
+                    _rows(kind="zeroshot", seed=1, iters=(0, 50), ret=lambda it, b: it + b + 2)])
+    zs = zs.assign(eval_return_stochastic=zs["eval_return"] / 4)
+    train = pd.concat([_rows(seed=0, iters=(0, 50, 100), ret=lambda it, b: 2 * it + b),
+                       _rows(seed=1, iters=(0, 50)), _rows(seed=2, iters=(0, 50), ret=lambda it, b: 1000.0)])
+    train = train.assign(eval_return_stochastic=train["eval_return"] / 2)
+    t = R.zero_shot_table(zs, train, (50, 100)).set_index("iteration")
+    assert list(t.index) == [50, 100] and t.loc[50, "seeds"] == 2 and t.loc[100, "seeds"] == 1
+    assert t.loc[50, "zero_shot"] == pytest.approx((50.5 + 52.5) / 2)
+    assert t.loc[50, "zero_shot_std"] == pytest.approx(np.std([50.5, 52.5], ddof=1))
+    assert t.loc[50, "zero_shot_stoch"] == pytest.approx(51.5 / 4)
+    assert t.loc[50, "train"] == pytest.approx((100.5 + 50.5) / 2)     # seeds 0 and 1 only: seed 2 has no zero-shot
+    assert t.loc[100, "stoch_vs_train"] == pytest.approx((100.5 / 4) / (200.5 / 2))
+    every = R.zero_shot_table(zs, None, None)
+    assert sorted(set(every["iteration"])) == [0, 50, 100] and every["train"].isna().all()
+    assert R.zero_shot_table(zs.iloc[:0], train).empty
+
+
 def test_transfer_table_zero_shot_is_iteration_zero():
     df = pd.concat([_rows(kind="transfer", method="hm-n", seed=s, iters=(0, 2), ret=lambda it, b: it + b + s)
                     for s in (0, 1)])

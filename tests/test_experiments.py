@@ -457,6 +457,10 @@ def test_killed_run_resumes_to_identical_rows(tmp_path):
                                                                           "amorpheus" / "seed0.csv")]
     assert len(ref) == (iters // SMOKE.eval_interval + 1) * SMOKE.n_train_bodies
     assert strip == ref
+    zs = [[{k: v for k, v in r.items() if k != "wall_s"} for r in _rows(ex.result_path(d / "results", "zeroshot",
+                                                                                    "Walker-v0", "amorpheus", 0))]
+          for d in (a, b)]
+    assert len(zs[1]) == (iters // SMOKE.eval_interval + 1) * SMOKE.n_unseen_bodies and zs[0] == zs[1]
     timing = ("rollout_s", "update_s")                               # the diagnostics too, but for seconds
     stats = [ex.stats_path(d / "results", "train", "Walker-v0", "amorpheus", 0) for d in (a, b)]
     got, want = ([{k: v for k, v in r.items() if k not in timing} for r in _rows(p)] for p in stats)

@@ -18,7 +18,7 @@ EXPECTED = {  # figures each notebook must write from the fixture results
     "01_training_curves": ["fig3_training_curves.png", "fig3_training_curves.svg", "table_train_final.csv",
                            "table_train_final.md"],
     "02_transfer": ["fig4_finetune_curves.png", "fig4_finetune_curves.svg", "fig4_zero_shot.png",
-                    "fig4_zero_shot.svg", "table_transfer.csv"],
+                    "fig4_zero_shot.svg", "table_transfer.csv", "fig4_zero_shot_curve.png"],
     "03_attention": ["fig5_attention_Pusher-v0_hm-d_seed0.png", "fig5_attention_Pusher-v0_hm-d_seed0.svg",
                      "fig5_stable_rank_Pusher-v0_hm-d_seed0.png", "fig5_rollout_Pusher-v0_hm-d_seed0.gif"],
 }
@@ -90,6 +90,8 @@ def test_tables_from_fixtures_hold_ours_and_paper(executed):
     z = pd.read_csv(tmp / "fig" / "table_transfer.csv")
     assert {"ours_zero_shot", "ours_stoch_zero_shot", "paper_zero_shot", "ours_finetuned", "paper_finetuned"} \
         <= set(z.columns)
+    c = pd.read_csv(tmp / "fig" / "table_zero_shot.csv")   # the fixtures' zero-shot curve stops before 50
+    assert {"iteration", "zero_shot", "zero_shot_stoch", "train_stoch", "stoch_vs_train"} <= set(c.columns)
 
 
 @pytest.mark.parametrize("name, override, message", [
