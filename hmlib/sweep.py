@@ -193,13 +193,15 @@ def _cost(prof: Profile, method: str) -> tuple[float, float, bool]:
 
 def stage_seconds(prof: Profile, method: str, stage: str, done_iterations: int = 0) -> tuple[float, bool]:
     """Estimated seconds of one stage from :data:`hmlib.config.MEASURED_COST` (1 thread, Walker-v0),
-    counting only the iterations (and evaluations) after ``done_iterations``; (seconds, measured?)."""
+    counting only the iterations (and evaluations) after ``done_iterations``; (seconds, measured?).
+    A training evaluation counts its zero-shot evaluation of the unseen bodies too (its statistics
+    rollout, where per-body statistics need one, is not counted: a few percent of an iteration)."""
     spi, ev, measured = _cost(prof, method)
     if stage == "attention":
         return STAGE_STARTUP_S + ev, measured
-    if stage == "train":
+    if stage == "train":  # each evaluation: the training bodies and the zero-shot curve's unseen ones
         iters, frac = prof.iterations, 1.0
-        ev_bodies = prof.n_train_bodies
+        ev_bodies = prof.n_train_bodies + prof.n_unseen_bodies
     else:
         iters, frac = prof.finetune_iterations, prof.n_unseen_bodies / prof.n_train_bodies
         ev_bodies = prof.n_unseen_bodies

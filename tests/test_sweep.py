@@ -110,9 +110,10 @@ def test_plan_resumes_from_a_checkpoint(tmp_path):
 def test_estimates_come_from_the_measured_table():
     spi, ev = MEASURED_COST[("quick", "hm-d")]
     secs, measured = sw.stage_seconds(QUICK, "hm-d", "train")
-    assert measured and secs == pytest.approx(STAGE_STARTUP_S + 70 * spi + 8 * ev)
+    zs = 25 / 15  # each evaluation: 15 training bodies + the zero-shot curve's 10 unseen ones
+    assert measured and secs == pytest.approx(STAGE_STARTUP_S + 70 * spi + 8 * ev * zs)
     rest, _ = sw.stage_seconds(QUICK, "hm-d", "train", done_iterations=60)
-    assert rest == pytest.approx(STAGE_STARTUP_S + 10 * spi + 1 * ev)
+    assert rest == pytest.approx(STAGE_STARTUP_S + 10 * spi + 1 * ev * zs)
     ft, _ = sw.stage_seconds(QUICK, "hm-d", "transfer")
     assert ft == pytest.approx(STAGE_STARTUP_S + 35 * spi * 10 / 15 + 5 * ev * 10 / 15)   # evals 0,10,20,30,35
     scaled, measured = sw.stage_seconds(get_profile("paper"), "metamorph", "train")
