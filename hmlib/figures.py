@@ -92,7 +92,8 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
                     continue
                 label = METHOD_LABELS.get(method, method) + (f" ({rset} robots)" if len(sets) > 1 else "")
                 x, y, e = s["iteration"].to_numpy(float), s["mean"].to_numpy(float), s["std"].to_numpy(float)
-                (h,) = ax.plot(x, y, color=color, lw=1.8, ls=("-", ":", "-.")[k % 3], label=label)
+                (h,) = ax.plot(x, y, color=color, lw=1.8, ls=("-", ":", "-.")[k % 3], label=label,
+                               marker="o" if len(x) == 1 else None, ms=5)  # one evaluation: a point
                 ax.fill_between(x, y - e, y + e, color=color, alpha=0.2, lw=0)
                 if mark_zero and (x == 0).any():
                     ax.plot([0], y[x == 0][:1], "o", color=color, ms=5)
@@ -110,13 +111,16 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
         ax.grid(alpha=0.3)
         if not len(s_t):
             ax.text(0.5, 0.5, "no results", ha="center", va="center", transform=ax.transAxes, color="0.5")
-    for ax in flat[: len(tasks)]:
-        ax.set_ylabel(ylabel)
+    cols = flat[0].get_gridspec().ncols
+    for i, ax in enumerate(flat[: len(tasks)]):
+        if i % cols == 0:  # the first panel of each row: long labels would run into the neighbour panel
+            ax.set_ylabel(ylabel)
     from matplotlib.lines import Line2D
     legend = [h for (m, _r), h in sorted(handles.items(), key=lambda kv: (list(methods).index(kv[0][0]),
                                                                          str(kv[0][1])))]
-    legend.append(Line2D([], [], color="0.4", ls="--", alpha=0.6,
-                         label="paper" + (" (iterations rescaled to our run)" if paper_x == "scaled" else "")))
+    if paper is not None:
+        legend.append(Line2D([], [], color="0.4", ls="--", alpha=0.6,
+                             label="paper" + (" (iterations rescaled to our run)" if paper_x == "scaled" else "")))
     fig.legend(handles=legend, loc="lower center", ncol=len(legend), frameon=False, bbox_to_anchor=(0.5, -0.02))
     if title:
         fig.suptitle(title)

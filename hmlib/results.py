@@ -688,6 +688,13 @@ def zero_shot_table(zs: pd.DataFrame, train: pd.DataFrame | None = None,
     return _order(pd.DataFrame(rows, columns=cols))
 
 
+#: columns of :func:`transfer_table`
+TRANSFER_TABLE_COLUMNS: tuple[str, ...] = (
+    "task", "method", "robots", "seeds", "ours_zero_shot", "ours_zero_shot_std", "ours_stoch_zero_shot",
+    "ours_stoch_zero_shot_std", "paper_zero_shot", "iteration", "ours_finetuned", "ours_finetuned_std",
+    "ours_stoch_finetuned", "ours_stoch_finetuned_std", "paper_at_iteration", "paper_finetuned")
+
+
 def transfer_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> pd.DataFrame:
     """Zero-shot (iteration 0) and fine-tuned (last iteration) returns on the unseen bodies, ours
     (deterministic ``ours_*`` and stochastic ``ours_stoch_*``) vs the paper's (its iteration 0, its
@@ -715,7 +722,9 @@ def transfer_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> pd.Da
             paper_at_iteration=paper_at(p, last),
             paper_finetuned=float(p.loc[p["iteration"].idxmax(), "mean_return"]) if len(p) else math.nan,
         ))
-    return _order(pd.DataFrame(rows))
+    if not rows:  # no transfer rows (yet): the table's columns, no row
+        return pd.DataFrame(columns=TRANSFER_TABLE_COLUMNS)
+    return _order(pd.DataFrame(rows, columns=TRANSFER_TABLE_COLUMNS))
 
 
 def _order(table: pd.DataFrame) -> pd.DataFrame:

@@ -270,6 +270,8 @@ def test_transfer_table_zero_shot_is_iteration_zero():
     assert t["paper_zero_shot"] == pytest.approx(4.40) and t["paper_finetuned"] == pytest.approx(10.00)
     s = R.transfer_table(df.assign(eval_return_stochastic=df["eval_return"] - 1)).iloc[0]
     assert s["ours_stoch_zero_shot"] == pytest.approx(0.0) and s["ours_stoch_finetuned"] == pytest.approx(2.0)
+    empty = R.transfer_table(df.iloc[:0])  # no fine-tuning yet (notebook 02 then shows the zero-shot curve)
+    assert empty.empty and tuple(empty.columns) == R.TRANSFER_TABLE_COLUMNS == tuple(R.transfer_table(df).columns)
 
 
 def test_tables_are_saved(tmp_path, params):
