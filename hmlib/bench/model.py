@@ -108,18 +108,19 @@ def bench_rows(method: str, batch: int = 170, infer_batch: int = 240, global_dim
     gen = np.random.default_rng(seed)
     opt = torch.optim.Adam(ac.parameters(), lr=1e-4, eps=1e-5)
 
-    def data(n: int):
+    def body_ids(n: int):  # a random mix of n body ids, as graphs[...] takes them on this device
         ids = gen.integers(0, bodies, n)
-        return (torch.randn(n, 25, 8).to(dev), torch.randn(n, global_dim).to(dev),
-                torch.as_tensor(ids, device=dev) if dev.type != "cpu" else ids)
+        return torch.as_tensor(ids, device=dev) if dev.type != "cpu" else ids
+
+    def data(n: int):
+        return torch.randn(n, 25, 8).to(dev), torch.randn(n, global_dim).to(dev), body_ids(n)
 
     nodes, glob, _ = data(batch)
     actions = torch.randn(batch, 25).to(dev)
     adv, ret = torch.randn(batch).to(dev), torch.randn(batch).to(dev)
 
     def train_step() -> None:
-        ids = gen.integers(0, bodies, batch)   # a new body mix: new per-type row counts
-        g = graphs[torch.as_tensor(ids, device=dev) if dev.type != "cpu" else ids]
+        g = graphs[body_ids(batch)]   # a new body mix: new per-type row counts
         lp, ent, v = ac.evaluate_actions(nodes, glob, g, actions)
         loss = -(lp * adv).mean() + 0.5 * (v - ret).pow(2).mean() - 0.0 * ent.mean()
         opt.zero_grad(set_to_none=True)
