@@ -50,17 +50,16 @@ class ZeroShot:
                                      arch=sim_arch(self.device), threads=self.threads)
         return self._stats_env
 
-    def normalizer(self, model: Any, obs_norm: Any, env: Any = None) -> Any:
+    def normalizer(self, model: Any, obs_norm: Any) -> Any:
         """The observation statistics to evaluate ``bodies`` with: ``obs_norm`` itself when its
         statistics are shared (node_stats "kind" / "cell"), else a copy holding the bodies' own,
-        gathered from a rollout of the frozen ``model`` on ``env`` (default :meth:`stats_env`)."""
+        gathered from a rollout of the frozen ``model`` on :meth:`stats_env`."""
         from hmlib.ppo import gather_obs_stats
 
         if obs_norm.node_stats != "body":
             return obs_norm
         norm = obs_norm.for_new_bodies(len(self.bodies))
-        gather_obs_stats(self.stats_env() if env is None else env, model, norm, self.bodies, self.n_steps,
-                         self.stats_seed, self.device)
+        gather_obs_stats(self.stats_env(), model, norm, self.bodies, self.n_steps, self.stats_seed, self.device)
         return norm
 
     def evaluate(self, model: Any, obs_norm: Any, stochastic: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
