@@ -223,7 +223,10 @@ OVERRIDE_SEP = "+"
 # --threads 1 --no-eval --precision both --timed-epochs 1`, idle 2-core VM, 2026-12-16 12:20 UTC, with
 # the bf16 shape padding (fp32 in the same run: 279.7 s; before the padding bf16 238.5 s, fp32 341.6 s;
 # with 2 threads then fp32 267.5 s, bf16 291.0 s); the two profiles share the paper's iteration; their
-# evaluation is quick's (same bodies, same episode length). smoke amorpheus: wall_s of the test runs (tests/test_sweep.py, 1 thread,
+# evaluation is quick's (same bodies, same episode length). cpu and paper hm-n (287 s) and metamorph
+# (346 s): the wall_s of their first 10 iterations of the committed Walker-v0 runs (bf16, 1 thread each,
+# two runs side by side on the 2-core VM, evaluations included, tests running beside them part of
+# the time: an upper bound), 2026-12-16 13:44-15:30 UTC; evaluation: quick's. smoke amorpheus: wall_s of the test runs (tests/test_sweep.py, 1 thread,
 # loaded 2-core VM, 2026-12-16; 3 bodies, evaluation capped at 20 steps: 0.4 s, i.e. 2.0 s per 15 bodies).
 # A (profile, method) missing here is estimated from the profile's hm-d row scaled by the method's
 # quick-profile ratio to hm-d, and marked "~" in the plan; a profile with PPO overrides
@@ -235,6 +238,10 @@ MEASURED_COST: dict[tuple[str, str], tuple[float, float]] = {
     ("quick", "amorpheus"): (14.5, 3.9),
     ("cpu", "hm-d"): (187.9, 4.5),
     ("paper", "hm-d"): (187.9, 4.5),
+    ("cpu", "hm-n"): (287.0, 5.4),
+    ("paper", "hm-n"): (287.0, 5.4),
+    ("cpu", "metamorph"): (346.0, 8.4),
+    ("paper", "metamorph"): (346.0, 8.4),
     ("smoke", "amorpheus"): (0.4, 2.0),
 }
 #: the profile whose rows give the methods' cost ratios (every method measured)

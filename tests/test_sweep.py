@@ -116,8 +116,9 @@ def test_estimates_come_from_the_measured_table():
     assert rest == pytest.approx(STAGE_STARTUP_S + 10 * spi + 1 * ev * zs)
     ft, _ = sw.stage_seconds(QUICK, "hm-d", "transfer")
     assert ft == pytest.approx(STAGE_STARTUP_S + 35 * spi * 10 / 15 + 5 * ev * 10 / 15)   # evals 0,10,20,30,35
-    scaled, measured = sw.stage_seconds(get_profile("paper"), "metamorph", "train")
-    assert not measured and scaled > sw.stage_seconds(get_profile("paper"), "hm-d", "train")[0]
+    scaled, measured = sw.stage_seconds(get_profile("paper"), "amorpheus", "train")  # no paper row: scaled
+    assert not measured and scaled < sw.stage_seconds(get_profile("paper"), "hm-d", "train")[0]  # quick: 14.5 < 16.7
+    assert sw.stage_seconds(CPU, "metamorph", "train")[1]                                       # measured at cpu
     # a profile with PPO overrides is estimated from its base profile's rows
     assert sw.stage_seconds(get_profile("cpu+node_stats=kind"), "hm-d", "train") == \
         sw.stage_seconds(CPU, "hm-d", "train")
