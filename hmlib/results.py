@@ -47,6 +47,8 @@ KINDS: dict[str, tuple[str, str]] = {  # kind -> (phase, split)
     "transfer": ("finetune", "unseen"),
     "zeroshot": ("zeroshot", "unseen"),  # the frozen policy at each training evaluation (iteration: training's)
 }
+#: the kinds of run that write per-iteration PPO diagnostics (zero-shot rows come from training's)
+STATS_KINDS: tuple[str, ...] = ("train", "transfer")
 #: columns of a train/transfer CSV, in the order :mod:`hmlib.experiments` writes them
 RESULT_COLUMNS: tuple[str, ...] = (
     "task", "method", "seed", "profile", "robots", "phase", "iteration", "env_steps", "body", "split",
@@ -272,8 +274,8 @@ def policy_path(results_dir: str | Path, profile: str, task: str, method: str, s
 def stats_path(results_dir: str | Path, kind: str, task: str, method: str, seed: int) -> Path:
     """``<results_dir>/stats/<kind>/<task>/<method>/seed<seed>.csv``: the per-iteration PPO
     diagnostics (:data:`STATS_COLUMNS`) of a train or transfer run, beside its evaluation rows."""
-    if kind not in KINDS:
-        raise ValueError(f"unknown results kind {kind!r}; known: {', '.join(KINDS)}")
+    if kind not in STATS_KINDS:
+        raise ValueError(f"unknown results kind {kind!r} for diagnostics; known: {', '.join(STATS_KINDS)}")
     return result_path(Path(results_dir) / "stats", kind, task, method, seed)
 
 
@@ -659,8 +661,8 @@ def zero_shot_table(zs: pd.DataFrame, train: pd.DataFrame | None = None,
     cols = ["task", "method", "robots", "iteration", "seeds", "zero_shot", "zero_shot_std", "zero_shot_stoch",
             "zero_shot_stoch_std", "train", "train_stoch", "stoch_vs_train"]
     det, sto = per_seed_curves(zs, "deterministic"), per_seed_curves(zs, "stochastic")
-    tdet = per_seed_curves(train, "deterministic") if train is not None else per_seed_curves(zs.iloc[:0])
-    tsto = per_seed_curves(train, "stochastic") if train is not None else per_seed_curves(zs.iloc[:0])
+    train = zs.iloc[:0] if train is None else train
+    tdet, tsto = per_seed_curves(train, "deterministic"), per_seed_curves(train, "stochastic")
 
     def pick(c: pd.DataFrame, task: str, method: str, robots: str, it: int, seeds: Iterable[int]) -> pd.Series:
         m = (c["task"] == task) & (c["method"] == method) & (c["robots"] == robots) & (c["iteration"] == it)
@@ -841,6 +843,7 @@ def find_attention_runs(params: Params) -> list[tuple[str, str, int]]:
 #: sweep stages each kind of results needs (transfer and attention start from a trained run)
 STAGES: dict[str, tuple[str, ...]] = {
     "train": ("train",), "transfer": ("train", "transfer"), "attention": ("train", "attention"),
+    "zeroshot": ("train",),  # the zero-shot curve is written by training
 }
 #: the sweep analyses attention on these only (hmlib.sweep.attention_applies)
 ATTENTION_TASKS: tuple[str, ...] = ("Pusher-v0",)

@@ -376,6 +376,8 @@ def test_experiment_command_and_run_false(params, capsys):
     p = R.Params("smoke", ("Walker-v0",), ("hm-d",), (0, 7), params.results_dir, params.figures_dir, False)
     assert R.run_missing(p, "train") == [("Walker-v0", "hm-d", 7)]  # reported, nothing run
     assert "1 train run(s) missing" in capsys.readouterr().out
+    zs = R.experiment_command("zeroshot", params)  # the zero-shot curve is written by training
+    assert zs[zs.index("--stages") + 1: zs.index("--tasks")] == ["train"]
     with pytest.raises(ValueError):
         R.experiment_command("eval", params)
 

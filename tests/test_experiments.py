@@ -368,6 +368,8 @@ def test_read_stats_absent_empty_and_corrupt(tmp_path):
         read_stats(tmp_path, "train", "Walker-v0", "hm-d", 0)
     with pytest.raises(ValueError, match="unknown results kind"):
         ex.stats_path(tmp_path, "attention", "Walker-v0", "hm-d", 0)
+    with pytest.raises(ValueError, match="unknown results kind 'zeroshot' for diagnostics"):
+        ex.stats_path(tmp_path, "zeroshot", "Walker-v0", "hm-d", 0)  # its rows come from training's
 
 
 def test_old_results_file_is_upgraded_when_a_run_appends(tmp_path):
