@@ -161,6 +161,17 @@ def _abs(path: str) -> Path:
     return p if p.is_absolute() else (Path.cwd() / p)
 
 
+def notebook_path(path: str) -> str:
+    """``path`` (relative to the current directory) as a notebook parameter: relative to the project root
+    when it lies inside it (what the notebooks resolve relative paths against), so that the executed
+    notebooks, which show their injected parameters, name no machine's absolute paths; else absolute."""
+    p = _abs(path).resolve()
+    try:
+        return str(p.relative_to(PROJECT_ROOT.resolve()))
+    except ValueError:
+        return str(p)
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         nbs = select(args.only, _abs(args.notebook_dir))
@@ -176,8 +187,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: no notebooks in {args.notebook_dir}", file=sys.stderr)
         return 2
     params: dict[str, Any] = dict(profile=args.profile, run=bool(args.run),
-                                  results_dir=str(_abs(args.results_dir)), figures_dir=str(_abs(args.figures_dir)),
-                                  checkpoint_dir=str(_abs(args.checkpoint_dir)))
+                                  results_dir=notebook_path(args.results_dir),
+                                  figures_dir=notebook_path(args.figures_dir),
+                                  checkpoint_dir=notebook_path(args.checkpoint_dir))
     for key in ("tasks", "methods", "seeds", "robots", "metric"):
         if getattr(args, key, None) is not None:
             value = getattr(args, key)

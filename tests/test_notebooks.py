@@ -141,6 +141,16 @@ def test_command_line_helpers(capsys):
     assert "unknown notebook" in capsys.readouterr().err
 
 
+def test_path_parameters_are_relative_to_the_project_root_inside_it(tmp_path, monkeypatch):
+    from hmlib.results import PROJECT_ROOT, resolve_path
+
+    monkeypatch.chdir(PROJECT_ROOT / "notebooks")
+    assert N.notebook_path("../results") == "results"  # the executed notebooks name no absolute local path
+    assert resolve_path(N.notebook_path("../figures")) == PROJECT_ROOT / "figures"
+    monkeypatch.chdir(tmp_path)
+    assert N.notebook_path("out") == str((tmp_path / "out").resolve())  # outside the project: absolute
+
+
 def test_failing_notebook_gives_exit_status_1(tmp_path, capsys):
     from hmlib.cli import main
 
