@@ -643,6 +643,19 @@ def _close(*envs: Any) -> None:
             close()
 
 
+def _trained_policy(ck: dict[str, Any], method: str, global_dim: int, profile: Profile,
+                    device: str = "cpu") -> tuple[Any, Any]:
+    """(actor-critic, observation normaliser) with the weights and statistics of a training checkpoint
+    (as saved by the PPO loop); the precision is the caller's to set."""
+    from hmlib.ppo import ObsNormalizer
+
+    model = build_model(method, global_dim, profile.model_overrides).to(device)
+    model.load_state_dict(ck["trainer"]["model"])
+    obs_norm = ObsNormalizer(global_dim)
+    obs_norm.load_state_dict(ck["trainer"]["obs_norm"])
+    return model, obs_norm
+
+
 def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", results_dir: str | Path = "results",
              checkpoint_dir: str | Path = "checkpoints", resume: bool = False, overwrite: bool = False,
              source: str = "latest", threads: int | None = None, device: str = "cpu",
@@ -658,7 +671,7 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     weight change) before the zero-shot evaluation, and keep updating during fine-tuning, as the
     original's one VecNormalize per robot; the shared statistics stay frozen. ``iterations``,
     ``robots``, ``overrides``: those of the training run (see :func:`train`)."""
-    from hmlib.ppo import ObsNormalizer, PPOTrainer, gather_obs_stats
+    from hmlib.ppo import PPOTrainer, gather_obs_stats
 
     prof = run_profile(task, method, seed, profile, overrides, iterations)
     robots = resolve_robots(task, robots)
@@ -695,10 +708,7 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     _seed_everything(env_seed)
     copies = prof.finetune_n_envs or prof.ppo.n_envs
     env = make_vecenv(task, bodies, copies, env_seed, n_threads, arch)
-    model = build_model(method, env.global_dim, prof.model_overrides).to(device)
-    model.load_state_dict(trained["trainer"]["model"])
-    obs_norm = ObsNormalizer(env.global_dim)
-    obs_norm.load_state_dict(trained["trainer"]["obs_norm"])
+    model, obs_norm = _trained_policy(trained, method, env.global_dim, prof, device)
     per_body = obs_norm.node_stats == "body"
     if per_body:
         obs_norm = obs_norm.for_new_bodies(len(bodies))
@@ -741,16 +751,11 @@ def zero_shot(task: str, method: str, seed: int = 0, profile: str = "cpu", resul
     ident = _ident("train", task, method, seed, prof, robot_bodies(task, "train", prof.n_train_bodies, robots),
                    robots, device)
     _check_identity(ck, ident, src)
-    from hmlib.ppo import ObsNormalizer
-
     unseen = _zero_shot_evaluator(task, prof, seed, robots, n_threads, device)
     try:
-        model = build_model(method, unseen.evaluator.env.global_dim, prof.model_overrides).to(device)
-        model.load_state_dict(ck["trainer"]["model"])
+        model, obs_norm = _trained_policy(ck, method, unseen.evaluator.env.global_dim, prof, device)
         if hasattr(model, "set_precision"):
             model.set_precision(ident["precision"])
-        obs_norm = ObsNormalizer(unseen.evaluator.env.global_dim)
-        obs_norm.load_state_dict(ck["trainer"]["obs_norm"])
         with torch.no_grad():
             det, stoch = unseen.evaluate(model, obs_norm, prof.ppo.eval_stochastic)
     finally:
@@ -864,17 +869,14 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
     trained = load_checkpoint(src)
     _check_identity(trained, _ident("train", task, method, seed, prof,
                                     robot_bodies(task, "train", prof.n_train_bodies, robots), robots, device), src)
-    from hmlib.ppo import ObsNormalizer, _to_device, cell_masks, deterministic_action, gather_obs_stats
+    from hmlib.ppo import _to_device, cell_masks, deterministic_action, gather_obs_stats
 
     the_body = robot_bodies(task, split, n_bodies, robots)[body]
     _seed_everything(seed)
     env = make_vecenv(task, [the_body], 1, EVAL_SEED, n_threads, arch)
-    model = build_model(method, env.global_dim, prof.model_overrides).to(device)
-    model.load_state_dict(trained["trainer"]["model"])
+    model, obs_norm = _trained_policy(trained, method, env.global_dim, prof, device)
     model.set_precision(trained["precision"])  # the run's own (its identity was checked above)
     model.eval()
-    obs_norm = ObsNormalizer(env.global_dim)
-    obs_norm.load_state_dict(trained["trainer"]["obs_norm"])
     body_ix = None
     if obs_norm.node_stats == "body":
         if split == "train":
