@@ -61,6 +61,16 @@ def _paper_x(paper_iter: np.ndarray, paper_max: float, ours_max: float, mode: st
     return paper_iter
 
 
+def _seed_set_segments(s: pd.DataFrame) -> list[tuple[int, int]]:
+    """[lo, hi) index ranges of consecutive rows of ``s`` (sorted by iteration) that average the
+    same seeds (``seed_set``); one range when the column is absent."""
+    if "seed_set" not in s.columns or not len(s):
+        return [(0, len(s))]
+    seed_sets = s["seed_set"].astype(str).to_list()
+    starts = [0] + [i for i in range(1, len(seed_sets)) if seed_sets[i] != seed_sets[i - 1]]
+    return list(zip(starts, starts[1:] + [len(seed_sets)]))
+
+
 def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequence[str], methods: Sequence[str],
                 *, ylabel: str = "mean eval return", xlabel: str = "PPO iteration", title: str = "",
                 paper_x: str = "iteration", mark_zero: bool = False):
@@ -71,12 +81,15 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
     reads "fraction of the run"), "iteration" draws them on their own iterations, up to the
     paper's first digitised point at or past our last iteration (so a partial run is not squeezed
     against a 1000-iteration axis).
-    ``mark_zero`` draws iteration 0 as a marker (zero-shot). Returns the matplotlib Figure.
+    ``mark_zero`` draws iteration 0 as a marker (zero-shot). Where the seeds averaged change along a
+    curve (``seed_set``, e.g. seeds 0, 1 to 50 and seed 0 alone after), the line breaks there: a
+    faint dotted join and a "seeds ..." label mark the change. Returns the matplotlib Figure.
     """
     if paper_x not in ("scaled", "iteration"):
         raise ValueError(f"paper_x must be 'scaled' or 'iteration', got {paper_x!r}")
     fig, by_task, flat = _task_axes(tasks)
     handles = {}
+    seed_set_changes = False
     for task, ax in by_task.items():
         s_t = summary[summary["task"] == task]
         ours_max = float(s_t["iteration"].max()) if len(s_t) else 0.0
@@ -92,12 +105,20 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
                     continue
                 label = METHOD_LABELS.get(method, method) + (f" ({rset} robots)" if len(sets) > 1 else "")
                 x, y, e = s["iteration"].to_numpy(float), s["mean"].to_numpy(float), s["std"].to_numpy(float)
-                (h,) = ax.plot(x, y, color=color, lw=1.8, ls=("-", ":", "-.")[k % 3], label=label,
-                               marker="o" if len(x) == 1 else None, ms=5)  # one evaluation: a point
-                ax.fill_between(x, y - e, y + e, color=color, alpha=0.2, lw=0)
+                segments = _seed_set_segments(s)
+                for j, (lo, hi) in enumerate(segments):  # a change of seed set breaks the line
+                    (h,) = ax.plot(x[lo:hi], y[lo:hi], color=color, lw=1.8, ls=("-", ":", "-.")[k % 3],
+                                   label=label, marker="o" if hi - lo == 1 else None, ms=5)  # one evaluation: a point
+                    ax.fill_between(x[lo:hi], (y - e)[lo:hi], (y + e)[lo:hi], color=color, alpha=0.2, lw=0)
+                    if j:
+                        ax.plot(x[lo - 1:lo + 1], y[lo - 1:lo + 1], color=color, lw=1.0, ls=(0, (1, 2)), alpha=0.7)
+                        ax.annotate(f"seeds {s['seed_set'].iloc[lo]}", (x[lo], y[lo]), textcoords="offset points",
+                                    xytext=(3, -9), fontsize=7, color=color)
+                        seed_set_changes = True
+                    if j == 0:
+                        handles[(method, rset)] = h
                 if mark_zero and (x == 0).any():
                     ax.plot([0], y[x == 0][:1], "o", color=color, ms=5)
-                handles[(method, rset)] = h
             if paper is not None:
                 p = paper[(paper["task"] == task) & (paper["method"] == method)].sort_values("iteration")
                 if paper_x == "iteration" and ours_max > 0:
@@ -118,6 +139,8 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
     from matplotlib.lines import Line2D
     legend = [h for (m, _r), h in sorted(handles.items(), key=lambda kv: (list(methods).index(kv[0][0]),
                                                                          str(kv[0][1])))]
+    if seed_set_changes:
+        legend.append(Line2D([], [], color="0.4", lw=1.0, ls=(0, (1, 2)), label="seed set changes"))
     if paper is not None:
         legend.append(Line2D([], [], color="0.4", ls="--", alpha=0.6,
                              label="paper" + (" (iterations rescaled to our run)" if paper_x == "scaled" else "")))

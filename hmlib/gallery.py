@@ -21,7 +21,7 @@ import numpy as np
 
 import hmlib
 from hmlib.device import add_device_argument, check_device
-from hmlib.results import policy_path, resolve_robots
+from hmlib.results import policy_path, resolve_robots, shown_path
 
 GALLERY_DIR = "gallery"
 MAX_GIF_BYTES = 1_500_000
@@ -140,7 +140,7 @@ def for_notebook(params: Any, finetune: bool, max_steps: int | None = None) -> l
         kind = "fine-tuned" if finetune else "trained"
         sets = ", ".join(f"{t}: {resolve_robots(t, robots)}" for t in params.tasks)
         print(f"no exported {kind} policies of profile {params.profile} and robots ({sets}) in "
-              f"{params.results_dir}/policies "
+              f"{shown_path(Path(params.results_dir) / 'policies')} "
               f"(runs export them when they finish; `python -m hmlib export` makes one from a checkpoint)")
     return gifs
 

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from hmlib.results import PROJECT_ROOT
+from hmlib.results import PROJECT_ROOT, shown_path
 
 NOTEBOOK_DIR = PROJECT_ROOT / "notebooks"
 EXECUTED_DIR = NOTEBOOK_DIR / "executed"
@@ -104,9 +104,28 @@ def execute(notebook: str | Path, parameters: dict[str, Any], output_dir: str | 
         pm.execute_notebook(str(notebook), str(out), parameters=parameters, kernel_name=KERNEL, cwd=str(cwd),
                             progress_bar=False, log_output=False, execution_timeout=timeout)
     finally:
+        if out.is_file():
+            _relative_papermill_paths(out)
         if html and out.is_file():
             to_html(out)
     return out
+
+
+def _relative_papermill_paths(executed: Path) -> None:
+    """Rewrite papermill's input_path/output_path metadata relative to the project root (when
+    inside it), so an executed notebook does not carry the checkout's absolute path."""
+    import nbformat
+
+    nb = nbformat.read(executed, as_version=4)
+    meta = nb.metadata.get("papermill", {})
+    changed = False
+    for key in ("input_path", "output_path"):
+        if isinstance(meta.get(key), str):
+            shown = shown_path(meta[key])
+            changed |= shown != meta[key]
+            meta[key] = shown
+    if changed:
+        nbformat.write(nb, executed)
 
 
 def to_html(executed: str | Path) -> Path:
@@ -165,11 +184,7 @@ def notebook_path(path: str) -> str:
     """``path`` (relative to the current directory) as a notebook parameter: relative to the project root
     when it lies inside it (what the notebooks resolve relative paths against), so that the executed
     notebooks, which show their injected parameters, name no machine's absolute paths; else absolute."""
-    p = _abs(path).resolve()
-    try:
-        return str(p.relative_to(PROJECT_ROOT.resolve()))
-    except ValueError:
-        return str(p)
+    return shown_path(_abs(path).resolve())
 
 
 def run(args: argparse.Namespace) -> int:

@@ -198,7 +198,17 @@ class Params:
         sets = ", ".join(f"{t}: {self.robots_of(t)}" for t in self.tasks)
         return (f"profile={self.profile}  run={self.run}  metric={self.metric}\nrobots:  {sets}\n"
                 f"tasks:   {', '.join(self.tasks)}\nmethods: {', '.join(self.methods)}\nseeds:   {seeds}\n"
-                f"results: {self.results_dir}\nfigures: {self.figures_dir}")
+                f"results: {shown_path(self.results_dir)}\nfigures: {shown_path(self.figures_dir)}")
+
+
+def shown_path(path: str | Path) -> str:
+    """``path`` as printed in notebooks and logs: relative to the project root when inside it
+    (so an executed notebook does not carry the machine's checkout path), else as given."""
+    p = Path(path)
+    try:
+        return str(p.resolve().relative_to(PROJECT_ROOT))
+    except ValueError:
+        return str(p)
 
 
 def check_params(profile: str, tasks: Any = None, methods: Any = None, seeds: Any = None,
@@ -519,16 +529,18 @@ def seed_summary(curves: pd.DataFrame) -> pd.DataFrame:
     """Mean and spread over seeds of :func:`per_seed_curves`: one row per (task, method, robots, iteration).
 
     Columns: task, method, robots, iteration, env_steps, mean, std (sample std over seeds; 0 for
-    one seed), min, max, n_seeds.
+    one seed), min, max, n_seeds, seed_set (the seeds averaged, e.g. "0,1": a curve whose seed set
+    changes between iterations is not one seed mean).
     """
-    cols = ["task", "method", "robots", "iteration", "env_steps", "mean", "std", "min", "max", "n_seeds"]
+    cols = ["task", "method", "robots", "iteration", "env_steps", "mean", "std", "min", "max", "n_seeds", "seed_set"]
     if curves.empty:
         return pd.DataFrame(columns=cols)
     curves = _with_robots(curves)
     g = curves.groupby(["task", "method", "robots", "iteration"], sort=True)
     out = g.agg(env_steps=("env_steps", "mean"), mean=("mean_return", "mean"), std=("mean_return", "std"),
                 min=("mean_return", "min"), max=("mean_return", "max"),
-                n_seeds=("seed", "nunique")).reset_index()
+                n_seeds=("seed", "nunique"),
+                seed_set=("seed", lambda v: ",".join(str(int(x)) for x in sorted(set(v))))).reset_index()
     out["std"] = out["std"].fillna(0.0)
     return out[cols]
 
@@ -896,7 +908,7 @@ def run_missing(params: Params, kind: str, *, dry_run: bool = False) -> list[tup
         raise ValueError(f"unknown results kind {kind!r}; known: {', '.join((*KINDS, 'attention'))}")
     if not params.run:
         if missing:
-            print(f"run=False: {len(missing)} {kind} run(s) missing; plotting what {params.results_dir} holds")
+            print(f"run=False: {len(missing)} {kind} run(s) missing; plotting what {shown_path(params.results_dir)} holds")
         return missing
     cmd = experiment_command(kind, params)
     if cmd is None:

@@ -209,6 +209,22 @@ def test_aggregation_over_bodies_then_seeds():
     assert (one["std"] == 0).all()
 
 
+def test_a_change_of_seed_set_breaks_the_curve():
+    # seeds 0 and 1 to iteration 1, seed 0 alone at 2 and 3: the mean at 2 is not the same seed mean
+    df = pd.concat([_rows(seed=0, iters=(0, 1, 2, 3)), _rows(seed=1, iters=(0, 1), ret=lambda it, b: it + b + 4)])
+    s = R.aggregate(df).sort_values("iteration")
+    assert s["seed_set"].tolist() == ["0,1", "0,1", "0", "0"]
+    assert F._seed_set_segments(s) == [(0, 2), (2, 4)]
+    assert F._seed_set_segments(s.drop(columns="seed_set")) == [(0, 4)]
+    fig = F.plot_curves(s, None, ["Walker-v0"], ["hm-d"])
+    ax = fig.axes[0]
+    assert "seeds 0" in [t.get_text() for t in ax.texts]
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert labels.count("HM-D") == 1 and "seed set changes" in labels
+    one = F.plot_curves(R.aggregate(_rows(iters=(0, 1, 2))), None, ["Walker-v0"], ["hm-d"])
+    assert "seed set changes" not in [t.get_text() for t in one.legends[0].get_texts()]
+
+
 def test_final_returns_table_ours_vs_paper():
     # seed 1 stops at iteration 1: the final iteration every seed reached is 1
     df = pd.concat([_rows(seed=0, iters=(0, 1, 2)), _rows(seed=1, iters=(0, 1), ret=lambda it, b: it + b + 1)])

@@ -76,6 +76,10 @@ def test_notebooks_execute_and_write_figures(executed):
     nb = nbformat.read(tmp / "exec" / "01_training_curves.ipynb", as_version=4)
     injected = [c for c in nb.cells if "injected-parameters" in c.metadata.get("tags", [])]
     assert injected and 'profile = "smoke"' in injected[0].source
+    # no absolute path of this checkout in what papermill and the parameters cell record
+    assert nb.metadata.papermill.input_path == "notebooks/01_training_curves.ipynb"
+    printed = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+    assert f"results: {FIX.relative_to(ROOT)}" in printed and str(ROOT) + "/" not in printed
 
 
 def test_tables_from_fixtures_hold_ours_and_paper(executed):
