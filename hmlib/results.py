@@ -67,10 +67,13 @@ STATS_COLUMNS: tuple[str, ...] = (
     "approx_kl", "clipfrac", "explained_variance", "grad_norm", "mean_raw_reward", "episodes_done",
     "rollout_s", "update_s", "precision", "version",
 )
-#: columns of an attention CSV as written; ``robots`` is optional when reading (older files lack it)
+#: columns of an attention CSV as written; ``robots`` and ``train_iteration`` (the training iteration
+#: of the checkpoint analysed) are optional when reading (older files lack them)
 ATTENTION_COLUMNS: tuple[str, ...] = (
-    "task", "method", "seed", "profile", "robots", "body", "step", "layer", "stable_rank", "reward", "version",
+    "task", "method", "seed", "profile", "robots", "train_iteration", "body", "step", "layer", "stable_rank",
+    "reward", "version",
 )
+_OPTIONAL_ATTENTION_COLUMNS = ("robots", "train_iteration")
 METHOD_LABELS: dict[str, str] = {
     "hm-d": "HM-D", "hm-n": "HM-N", "hm-nd": "HM-ND", "metamorph": "MetaMorph", "amorpheus": "Amorpheus",
 }
@@ -803,6 +806,17 @@ class AttentionRun:
     arrays: dict[str, np.ndarray]  # every npz array (package_pos etc. when written)
     source: Path
 
+    @property
+    def train_iteration(self) -> int | None:
+        """The training iteration of the checkpoint analysed (None for files from before it was written)."""
+        return int(self.arrays["train_iteration"]) if "train_iteration" in self.arrays else None
+
+    def label(self, task: str, method: str, seed: int) -> str:
+        """A figure title: task, method, seed and, when known, the training iteration analysed."""
+        it = self.train_iteration
+        return (f"{task}, {METHOD_LABELS.get(method, method)}, seed {seed}"
+                + ("" if it is None else f", training iteration {it}"))
+
 
 def load_attention(results_dir: str | Path, task: str, method: str, seed: int) -> AttentionRun:
     """Read ``results/attention/<task>/<method>/seed<S>.{csv,npz}`` and check shapes."""
@@ -812,7 +826,7 @@ def load_attention(results_dir: str | Path, task: str, method: str, seed: int) -
         raise ValueError(f"no attention results at {csv} (+ .npz): run "
                          f"`python -m hmlib attention --task {task} --method {method} --seed {seed}` or set run=True")
     table = pd.read_csv(csv)
-    miss = [c for c in ATTENTION_COLUMNS if c not in table.columns and c != "robots"]
+    miss = [c for c in ATTENTION_COLUMNS if c not in table.columns and c not in _OPTIONAL_ATTENTION_COLUMNS]
     if miss:
         raise ValueError(f"{csv}: missing column(s) {', '.join(miss)}")
     with np.load(npz) as z:

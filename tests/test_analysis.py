@@ -323,6 +323,7 @@ def test_load_attention_fixture():
     assert sr[r.peak_step] == pytest.approx(sr.max(), rel=1e-4) and sr[r.valley_step] == pytest.approx(sr.min(), rel=1e-4)
     layer2 = r.table[r.table.layer == 2].sort_values("step")["stable_rank"].to_numpy()
     np.testing.assert_allclose(layer2, sr, rtol=1e-4)  # npz stores float32
+    assert r.train_iteration is None and r.label("Pusher-v0", "hm-d", 0) == "Pusher-v0, HM-D, seed 0"  # older files
     with pytest.raises(ValueError, match="no attention results"):
         R.load_attention(FIX, "Pusher-v0", "hm-n", 0)
 

@@ -10,8 +10,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from hmlib import experiments as ex
+from hmlib import results as R
 from hmlib.config import get_profile
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -192,6 +194,12 @@ def test_smoke_attention_outputs(smoke_run):
     assert np.all(sr >= 1.0 - 1e-9)
     a = npz["attention"][0].astype(np.float64)
     assert float(rows[0]["stable_rank"]) == pytest.approx(ex.stable_rank(a), rel=1e-4)
+    # which checkpoint was analysed: its training iteration, in every row and in the npz
+    best = torch.load(ex.checkpoint_path(tmp / "ck", "smoke", "Pusher-v0", "hm-d", 0) / f"{npz['source']}.pt",
+                      weights_only=True)
+    assert {int(r["train_iteration"]) for r in rows} == {int(npz["train_iteration"])} == {int(best["iteration"])}
+    run = R.load_attention(tmp / "results", "Pusher-v0", "hm-d", 0)
+    assert run.label("Pusher-v0", "hm-d", 0) == f"Pusher-v0, HM-D, seed 0, training iteration {int(best['iteration'])}"
 
 
 def test_complete_run_is_skipped_and_mismatch_refused(smoke_run, tmp_path):

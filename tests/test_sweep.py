@@ -107,6 +107,29 @@ def test_plan_resumes_from_a_checkpoint(tmp_path):
     assert sw.plan_chain("Pusher-v0", "hm-n", 0, CPU, sw.STAGES, res, ck).skipped == ["train"]
 
 
+def test_attention_of_a_part_trained_run_is_not_complete(tmp_path):
+    res = tmp_path / "results"
+    csv_path = result_path(res, "attention", "Pusher-v0", "hm-d", 0)
+    csv_path.parent.mkdir(parents=True)
+    csv_path.with_suffix(".npz").write_bytes(b"npz")
+
+    def write(**extra):
+        cols = ["task", "method", "seed", "profile", "robots", *extra, "step"]
+        with open(csv_path, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(cols)
+            w.writerow(["Pusher-v0", "hm-d", 0, "cpu", "paper", *extra.values(), 0])
+
+    write(train_iteration=50)                        # analysed at 50 of the profile's 100
+    assert not sw.attention_complete(res, "Pusher-v0", "hm-d", 0, CPU)
+    assert sw.plan_chain("Pusher-v0", "hm-d", 0, CPU, ["attention"], res, tmp_path / "ck").run == ["attention"]
+    write(train_iteration=CPU.iterations)
+    assert sw.attention_complete(res, "Pusher-v0", "hm-d", 0, CPU)
+    write()                                          # a file from before the column: counts
+    assert sw.attention_complete(res, "Pusher-v0", "hm-d", 0, CPU)
+    assert not sw.attention_complete(res, "Pusher-v0", "hm-d", 0, CPU, "hmlib")
+
+
 def test_estimates_come_from_the_measured_table():
     spi, ev = MEASURED_COST[("quick", "hm-d")]
     secs, measured = sw.stage_seconds(QUICK, "hm-d", "train")
