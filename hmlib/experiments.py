@@ -843,7 +843,8 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
     (robot point positions at the state each step's attention was computed on), ``package_pos``
     [T, 2, m] (tasks with a package), ``peak_step``, ``valley_step`` (argmax / argmin of the stable
     rank), ``layer``, ``net``, ``split``, ``body_index``, ``profile``, ``robots``, ``train_iteration``
-    (the training iteration of the checkpoint analysed), ``source`` (latest | best). ``robots``,
+    (how far the run had trained when analysed; also in every CSV row), ``checkpoint_iteration``
+    (the iteration of the checkpoint analysed), ``source`` (latest | best). ``robots``,
     ``overrides``, ``iterations``: those of the training run (see :func:`train`). The CSV keeps the
     rows of other (profile, robots); the NPZ is the latest analysis's (it names its profile and robots).
     With per-body statistics (node_stats="body"), a training body uses its own; an unseen body's are
@@ -916,7 +917,9 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
             if bool(np.asarray(terminated)[0] or np.asarray(truncated)[0]):
                 break
     layer_idx = layer % n_layers if n_layers else layer
-    train_iteration = int(trained["iteration"])
+    checkpoint_iteration = int(trained["iteration"])     # the checkpoint analysed (best: its best evaluation)
+    status = read_status(ck / "train.json")               # how far the run had trained when analysed
+    train_iteration = int(status["iteration"]) if status else checkpoint_iteration
     rows = [dict(task=task, method=method, seed=seed, profile=prof.name, robots=robots,
                  train_iteration=train_iteration, body=body, step=t, layer=layer_idx, stable_rank=repr(ranks[t]),
                  reward=repr(rewards[t]), version=hmlib.__version__)
@@ -932,10 +935,12 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
                         reward=np.asarray(rewards), body=np.asarray(the_body, dtype=np.int64),
                         robot_pos=np.stack(positions), peak_step=int(sr.argmax()), valley_step=int(sr.argmin()),
                         layer=layer_idx, net=net, split=split, body_index=body, profile=prof.name, robots=robots,
-                        train_iteration=train_iteration, source=source, **extra)
+                        train_iteration=train_iteration, checkpoint_iteration=checkpoint_iteration, source=source,
+                        **extra)
     _close(env)
     _atomic_write_bytes(result_path(results_dir, "attention", task, method, seed, "npz"), buf.getvalue())
-    print(f"attention {task} {method} seed{seed} ({source} checkpoint, training iteration {train_iteration}): "
+    print(f"attention {task} {method} seed{seed} (trained to iteration {train_iteration}, {source} checkpoint: "
+          f"iteration {checkpoint_iteration}): "
           f"{len(ranks)} steps, layer {layer_idx} ({net}); stable rank "
           f"peak {sr.max():.3f} at step {int(sr.argmax())}, valley {sr.min():.3f} at step {int(sr.argmin())}")
     return csv_path

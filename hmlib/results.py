@@ -67,8 +67,8 @@ STATS_COLUMNS: tuple[str, ...] = (
     "approx_kl", "clipfrac", "explained_variance", "grad_norm", "mean_raw_reward", "episodes_done",
     "rollout_s", "update_s", "precision", "version",
 )
-#: columns of an attention CSV as written; ``robots`` and ``train_iteration`` (the training iteration
-#: of the checkpoint analysed) are optional when reading (older files lack them)
+#: columns of an attention CSV as written; ``robots`` and ``train_iteration`` (how far the training
+#: run had trained when analysed) are optional when reading (older files lack them)
 ATTENTION_COLUMNS: tuple[str, ...] = (
     "task", "method", "seed", "profile", "robots", "train_iteration", "body", "step", "layer", "stable_rank",
     "reward", "version",
@@ -808,14 +808,17 @@ class AttentionRun:
 
     @property
     def train_iteration(self) -> int | None:
-        """The training iteration of the checkpoint analysed (None for files from before it was written)."""
+        """How far the run had trained when analysed (None for files from before it was written)."""
         return int(self.arrays["train_iteration"]) if "train_iteration" in self.arrays else None
 
     def label(self, task: str, method: str, seed: int) -> str:
-        """A figure title: task, method, seed and, when known, the training iteration analysed."""
+        """A figure title: task, method, seed and, when known, how far the run had trained and the
+        checkpoint's own iteration where it differs (a best checkpoint)."""
         it = self.train_iteration
+        ck = int(self.arrays["checkpoint_iteration"]) if "checkpoint_iteration" in self.arrays else it
         return (f"{task}, {METHOD_LABELS.get(method, method)}, seed {seed}"
-                + ("" if it is None else f", training iteration {it}"))
+                + ("" if it is None else f", trained {it} iterations")
+                + ("" if ck == it else f" (best checkpoint: iteration {ck})"))
 
 
 def load_attention(results_dir: str | Path, task: str, method: str, seed: int) -> AttentionRun:

@@ -10,8 +10,8 @@ Pusher-v0 and the HM methods). ``python -m hmlib sweep`` (and :func:`sweep`):
    clone without ``checkpoints/``, when the committed results hold it (train / transfer: rows of
    this profile name and robot set at the final iteration for every body, plus the exported policy
    ``<results>/policies/<profile>/<robots>/<task>/<method>/seed<S>[-finetune].pt``,
-   :func:`policy_exported`; attention: its CSV rows of this profile and robot set, analysing the
-   finished run's checkpoint, and its NPZ).
+   :func:`policy_exported`; attention: its CSV rows of this profile and robot set, made once the
+   run had finished training, and its NPZ).
    Incomplete stages resume from their checkpoint if it is there, else start over; ``rerun``
    forces every selected stage to start over. The plan (chain, stages to run, stages skipped,
    estimated hours from :data:`hmlib.config.MEASURED_COST`) is printed first; ``dry_run`` stops there.
@@ -77,9 +77,9 @@ DEFAULT_LOG_DIR = "logs/submitit"
 
 def attention_complete(results_dir: str | Path, task: str, method: str, seed: int, prof: Profile,
                        robots: str | None = None) -> bool:
-    """Whether the attention CSV holds rows of this profile and robot set, of the finished run's
-    checkpoint (``train_iteration`` = the profile's last iteration; rows from before that column
-    count), and its NPZ exists. An analysis of a part-trained run is not complete."""
+    """Whether the attention CSV holds rows of this profile and robot set, made once the run had
+    finished training (``train_iteration`` = the profile's last iteration; rows from before that
+    column count), and its NPZ exists. An analysis of a part-trained run is not complete."""
     robots = resolve_robots(task, robots)
     npz = result_path(results_dir, "attention", task, method, seed, "npz")
     rows = read_rows(result_path(results_dir, "attention", task, method, seed))

@@ -194,12 +194,16 @@ def test_smoke_attention_outputs(smoke_run):
     assert np.all(sr >= 1.0 - 1e-9)
     a = npz["attention"][0].astype(np.float64)
     assert float(rows[0]["stable_rank"]) == pytest.approx(ex.stable_rank(a), rel=1e-4)
-    # which checkpoint was analysed: its training iteration, in every row and in the npz
-    best = torch.load(ex.checkpoint_path(tmp / "ck", "smoke", "Pusher-v0", "hm-d", 0) / f"{npz['source']}.pt",
-                      weights_only=True)
-    assert {int(r["train_iteration"]) for r in rows} == {int(npz["train_iteration"])} == {int(best["iteration"])}
+    # how far the run had trained (every row, the npz) and which checkpoint was analysed (the npz)
+    ck = ex.checkpoint_path(tmp / "ck", "smoke", "Pusher-v0", "hm-d", 0)
+    analysed = torch.load(ck / f"{npz['source']}.pt", weights_only=True)
+    assert {int(r["train_iteration"]) for r in rows} == {int(npz["train_iteration"])} == {SMOKE.iterations}
+    assert int(npz["checkpoint_iteration"]) == int(analysed["iteration"])
     run = R.load_attention(tmp / "results", "Pusher-v0", "hm-d", 0)
-    assert run.label("Pusher-v0", "hm-d", 0) == f"Pusher-v0, HM-D, seed 0, training iteration {int(best['iteration'])}"
+    label = run.label("Pusher-v0", "hm-d", 0)
+    assert label.startswith(f"Pusher-v0, HM-D, seed 0, trained {SMOKE.iterations} iterations")
+    assert (f"(best checkpoint: iteration {int(analysed['iteration'])})" in label) == \
+        (int(analysed["iteration"]) != SMOKE.iterations)
 
 
 def test_complete_run_is_skipped_and_mismatch_refused(smoke_run, tmp_path):
