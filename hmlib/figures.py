@@ -83,7 +83,7 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
     against a 1000-iteration axis).
     ``mark_zero`` draws iteration 0 as a marker (zero-shot). Where the seeds averaged change along a
     curve (``seed_set``, e.g. seeds 0, 1 to 50 and seed 0 alone after), the line breaks there: a
-    faint dotted join and a "seeds ..." label mark the change. Returns the matplotlib Figure.
+    faint dotted join and a "seed(s) ..." label mark the change. Returns the matplotlib Figure.
     """
     if paper_x not in ("scaled", "iteration"):
         raise ValueError(f"paper_x must be 'scaled' or 'iteration', got {paper_x!r}")
@@ -112,7 +112,9 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
                     ax.fill_between(x[lo:hi], (y - e)[lo:hi], (y + e)[lo:hi], color=color, alpha=0.2, lw=0)
                     if j:
                         ax.plot(x[lo - 1:lo + 1], y[lo - 1:lo + 1], color=color, lw=1.0, ls=(0, (1, 2)), alpha=0.7)
-                        ax.annotate(f"seeds {s['seed_set'].iloc[lo]}", (x[lo], y[lo]), textcoords="offset points",
+                        seeds = str(s["seed_set"].iloc[lo])
+                        ax.annotate(("seeds " if "," in seeds else "seed ") + seeds, (x[lo], y[lo]),
+                                    textcoords="offset points",
                                     xytext=(3, -9), fontsize=7, color=color)
                         seed_set_changes = True
                     if j == 0:
