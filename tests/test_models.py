@@ -146,6 +146,28 @@ def test_batched_layer_equals_per_node_reference(method, conv, per_head, nb):
     assert torch.allclose(attn.sum(-1)[has], torch.ones(()).double())
 
 
+@pytest.mark.parametrize("method", ["hm-d", "hm-n", "hm-nd"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.bfloat16])
+def test_sorted_residual_stream_equals_cell_order_layers(method, dtype):
+    """encode() keeps the residual stream type-sorted (padded in bf16); the result equals the
+    layers applied one by one in cell order, bit for bit."""
+    ac = _model(method)
+    net = ac.actor.double() if dtype == torch.float64 else ac.actor
+    bodies = _bodies()
+    graph = ac.graphs(bodies)
+    nodes = torch.randn(len(bodies), 25, 8, dtype=torch.float64).to(dtype)
+    got, _, states = net.encode(nodes, graph, return_states=True)
+    groups = graph.type_groups(1)
+    x = net.encoder.sorted_forward(split_sorted(nodes.reshape(-1, 8), groups))
+    x = torch.tanh(x).index_select(0, groups.inv).view(len(bodies), 25, -1) + net.pos.to(dtype)
+    want = [x]
+    for layer in net.layers:
+        x, _ = layer(x, graph)
+        want.append(x)
+    assert all(torch.equal(a, b) for a, b in zip(states, want))
+    assert torch.equal(got, net.norm(x))
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_mixed_batch_equals_each_body_alone(method):
     ac = _model(method)

@@ -10,7 +10,8 @@ HGT layer (one per ``n_layers``), per target t and head:
     x_t     <- x_t + A[tau(t)] GELU(concat_heads agg_t)
 Non-target cells are never updated. Type-specific maps (K, Q, V, A, input encoder) are applied by
 each cell's TRUE type with grouped matmuls over the type-sorted cells of the whole batch (one
-matmul per type, K|V|Q fused).
+matmul per type, K|V|Q fused). The residual stream stays in that type-sorted order through the
+layers (``HGTLayer.forward_sorted``); only K|V|Q and the aggregate visit cell order.
 
 Implementation (dense, batched, no loop over samples or cells): each target has S = 4 (or 8)
 neighbour slots, one per direction. Scores: one q k^T per sample and head (25 x 25) read at the
@@ -34,7 +35,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from hmlib import morphology as M
-from hmlib.models.common import Decoder, LayerNorm, TypedLinear, cast, mlp, shape_bucket, split_sorted, unsort
+from hmlib.models.common import (Decoder, LayerNorm, TypedLinear, cast, mlp, permute_rows, shape_bucket, split_sorted,
+                                 unsort)
 from hmlib.models.graph import CELLS, GraphBatch, RelationLayout, TypeGroups, slot_neighbours
 
 
@@ -144,10 +146,20 @@ class HGTLayer(nn.Module):
                 ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """x: [B, C, d] -> ([B, C, d], attention [B, h, C, C] or None)."""
         b, c, d = x.shape
-        h, dk, n_slots, n_ctx = self.h, self.dk, self.nbr.shape[1], self.n_ctx
         groups = g.type_groups(shape_bucket(x.dtype))
-        xs = split_sorted(x.reshape(b * c, d), groups)
-        kvq_sorted = self._kvq(xs)
+        y, attn = self.forward_sorted(permute_rows(x.reshape(b * c, d), groups.perm, groups.inv), g, groups,
+                                      return_attn)
+        return unsort(y, groups).view(b, c, d), attn
+
+    def forward_sorted(self, x: torch.Tensor, g: GraphBatch, groups: TypeGroups, return_attn: bool = False
+                       ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The layer on type-sorted rows: x [N', d] (``groups`` = ``g.type_groups(...)``, padding
+        rows included) -> ([N', d], attention [B, h, C, C] or None). A stack of layers keeps its
+        residual stream in this order, so only K|V|Q and the aggregate change order per layer."""
+        b, c = g.types.shape
+        d = x.shape[-1]
+        h, dk, n_slots, n_ctx = self.h, self.dk, self.nbr.shape[1], self.n_ctx
+        kvq_sorted = self._kvq(x.split(groups.counts, 0))
         kvq = unsort(kvq_sorted, groups).view(b, c, 3, h, dk)
         kh, vh, qh = kvq.permute(2, 0, 3, 1, 4).contiguous().unbind(0)      # [B, h, C, dk] each
         # scores: one dense q k^T per (sample, head) (25 x 25, cheap), read at the S neighbour slots
@@ -160,7 +172,7 @@ class HGTLayer(nn.Module):
             aggs = self._aggregate_target_side(alpha, kvq, g, groups)
         else:
             aggs = split_sorted(F.gelu(self._aggregate_source_side(alpha, vh, kvq_sorted, g, groups)), groups)
-        upd = unsort(self.out.sorted_forward(aggs), groups).view(b, c, d)  # 0 for non-targets
+        upd = self.out.sorted_forward(aggs)                                  # [N', d], 0 for non-targets
         attn = None
         if return_attn:  # dense [B, h, C, C]: row = target, column = source
             attn = alpha.new_zeros(b, h, c, c).scatter_add(3, nbr0, alpha)
@@ -250,16 +262,17 @@ class HeteroMorpheus(nn.Module):
         layer (input embedding first, before the norm)."""
         b, c, f = nodes.shape
         groups = g.type_groups(shape_bucket(nodes.dtype))
+        # the residual stream stays type-sorted through the layers ([N', d], padding rows included)
         x = torch.tanh(self.encoder.sorted_forward(split_sorted(nodes.reshape(b * c, f), groups)))
-        x = self.drop(unsort(x, groups).view(b, c, -1) + cast(self.pos, x.dtype))
-        attn, states = [], [x] if return_states else []
+        x = self.drop(x + cast(self.pos, x.dtype).index_select(0, groups.perm % c))
+        attn, states = [], [unsort(x, groups).view(b, c, -1)] if return_states else []
         for layer in self.layers:
-            x, a = layer(x, g, return_attn)
+            x, a = layer.forward_sorted(x, g, groups, return_attn)
             if return_attn:
                 attn.append(a)
             if return_states:
-                states.append(x)
-        return self.norm(x), attn, states
+                states.append(unsort(x, groups).view(b, c, -1))
+        return self.norm(unsort(x, groups).view(b, c, -1)), attn, states
 
     def forward(self, nodes: torch.Tensor, globals_: torch.Tensor, g: GraphBatch,
                 return_attn: bool = False) -> tuple[torch.Tensor, list[torch.Tensor]]:
