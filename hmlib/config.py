@@ -226,7 +226,9 @@ OVERRIDE_SEP = "+"
 # evaluation is quick's (same bodies, same episode length). cpu and paper hm-n (287 s) and metamorph
 # (346 s): the wall_s of their first 10 iterations of the committed Walker-v0 runs (bf16, 1 thread each,
 # two runs side by side on the 2-core VM, evaluations included, tests running beside them part of
-# the time: an upper bound), 2026-12-16 13:44-15:30 UTC; evaluation: quick's. smoke amorpheus: wall_s of the test runs (tests/test_sweep.py, 1 thread,
+# the time: an upper bound), 2026-12-16 13:44-15:30 UTC; evaluation: quick's. cpu and paper amorpheus
+# (118 s): the wall_s of iterations 30-50 of the committed Walker-v0 run (bf16, 1 thread, beside one
+# other run), 2026-12-16 23:51-00:29 UTC; evaluation: quick's. smoke amorpheus: wall_s of the test runs (tests/test_sweep.py, 1 thread,
 # loaded 2-core VM, 2026-12-16; 3 bodies, evaluation capped at 20 steps: 0.4 s, i.e. 2.0 s per 15 bodies).
 # A (profile, method) missing here is estimated from the profile's hm-d row scaled by the method's
 # quick-profile ratio to hm-d, and marked "~" in the plan; a profile with PPO overrides
@@ -242,6 +244,8 @@ MEASURED_COST: dict[tuple[str, str], tuple[float, float]] = {
     ("paper", "hm-n"): (287.0, 5.4),
     ("cpu", "metamorph"): (346.0, 8.4),
     ("paper", "metamorph"): (346.0, 8.4),
+    ("cpu", "amorpheus"): (118.0, 3.9),
+    ("paper", "amorpheus"): (118.0, 3.9),
     ("smoke", "amorpheus"): (0.4, 2.0),
 }
 #: the profile whose rows give the methods' cost ratios (every method measured)

@@ -130,7 +130,7 @@ def test_attention_of_a_part_trained_run_is_not_complete(tmp_path):
     assert not sw.attention_complete(res, "Pusher-v0", "hm-d", 0, CPU, "hmlib")
 
 
-def test_estimates_come_from_the_measured_table():
+def test_estimates_come_from_the_measured_table(monkeypatch):
     spi, ev = MEASURED_COST[("quick", "hm-d")]
     secs, measured = sw.stage_seconds(QUICK, "hm-d", "train")
     zs = 25 / 15  # each evaluation: 15 training bodies + the zero-shot curve's 10 unseen ones
@@ -139,6 +139,7 @@ def test_estimates_come_from_the_measured_table():
     assert rest == pytest.approx(STAGE_STARTUP_S + 10 * spi + 1 * ev * zs)
     ft, _ = sw.stage_seconds(QUICK, "hm-d", "transfer")
     assert ft == pytest.approx(STAGE_STARTUP_S + 35 * spi * 10 / 15 + 5 * ev * 10 / 15)   # evals 0,10,20,30,35
+    monkeypatch.delitem(MEASURED_COST, ("paper", "amorpheus"))
     scaled, measured = sw.stage_seconds(get_profile("paper"), "amorpheus", "train")  # no paper row: scaled
     assert not measured and scaled < sw.stage_seconds(get_profile("paper"), "hm-d", "train")[0]  # quick: 14.5 < 16.7
     assert sw.stage_seconds(CPU, "metamorph", "train")[1]                                       # measured at cpu
