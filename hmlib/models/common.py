@@ -134,10 +134,15 @@ def permute_rows(x: torch.Tensor, idx: torch.Tensor, back: torch.Tensor,
     return x.index_select(0, idx)
 
 
+def sort_rows(x_flat: torch.Tensor, groups: TypeGroups) -> torch.Tensor:
+    """Rows of ``x_flat`` [N, ...] in type-sorted order [N', ...] (padding rows included);
+    ``groups`` = ``GraphBatch.type_groups(pad_to)``; :func:`unsort` is its inverse."""
+    return permute_rows(x_flat, groups.perm, groups.inv)
+
+
 def split_sorted(x_flat: torch.Tensor, groups: TypeGroups) -> tuple[torch.Tensor, ...]:
-    """Rows of ``x_flat`` [N, ...] in type-sorted order (padding rows included), split into
-    per-type segments (views); ``groups`` = ``GraphBatch.type_groups(pad_to)``."""
-    return permute_rows(x_flat, groups.perm, groups.inv).split(groups.counts, 0)
+    """:func:`sort_rows`, split into per-type segments (views)."""
+    return sort_rows(x_flat, groups).split(groups.counts, 0)
 
 
 def unsort(x_sorted: torch.Tensor, groups: TypeGroups) -> torch.Tensor:

@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from hmlib import morphology as M
-from hmlib.models.common import (Decoder, LayerNorm, TypedLinear, cast, mlp, permute_rows, shape_bucket, split_sorted,
+from hmlib.models.common import (Decoder, LayerNorm, TypedLinear, cast, mlp, shape_bucket, sort_rows, split_sorted,
                                  unsort)
 from hmlib.models.graph import CELLS, GraphBatch, RelationLayout, TypeGroups, slot_neighbours
 
@@ -147,8 +147,7 @@ class HGTLayer(nn.Module):
         """x: [B, C, d] -> ([B, C, d], attention [B, h, C, C] or None)."""
         b, c, d = x.shape
         groups = g.type_groups(shape_bucket(x.dtype))
-        y, attn = self.forward_sorted(permute_rows(x.reshape(b * c, d), groups.perm, groups.inv), g, groups,
-                                      return_attn)
+        y, attn = self.forward_sorted(sort_rows(x.reshape(b * c, d), groups), g, groups, return_attn)
         return unsort(y, groups).view(b, c, d), attn
 
     def forward_sorted(self, x: torch.Tensor, g: GraphBatch, groups: TypeGroups, return_attn: bool = False
@@ -265,14 +264,18 @@ class HeteroMorpheus(nn.Module):
         # the residual stream stays type-sorted through the layers ([N', d], padding rows included)
         x = torch.tanh(self.encoder.sorted_forward(split_sorted(nodes.reshape(b * c, f), groups)))
         x = self.drop(x + cast(self.pos, x.dtype).index_select(0, groups.perm % c))
-        attn, states = [], [unsort(x, groups).view(b, c, -1)] if return_states else []
+
+        def in_cell_order(rows: torch.Tensor) -> torch.Tensor:  # [N', d] -> [B, C, d]
+            return unsort(rows, groups).view(b, c, -1)
+
+        attn, states = [], [in_cell_order(x)] if return_states else []
         for layer in self.layers:
             x, a = layer.forward_sorted(x, g, groups, return_attn)
             if return_attn:
                 attn.append(a)
             if return_states:
-                states.append(unsort(x, groups).view(b, c, -1))
-        return self.norm(unsort(x, groups).view(b, c, -1)), attn, states
+                states.append(in_cell_order(x))
+        return self.norm(in_cell_order(x)), attn, states
 
     def forward(self, nodes: torch.Tensor, globals_: torch.Tensor, g: GraphBatch,
                 return_attn: bool = False) -> tuple[torch.Tensor, list[torch.Tensor]]:
