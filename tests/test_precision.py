@@ -131,6 +131,23 @@ def test_bench_train_runs_both_precisions_and_reports_them(capsys):
     assert lines[1]["speedup_vs_fp32"] > 0 and lines[1]["fp32_seconds_per_iteration"] == lines[0]["seconds_per_iteration"]
 
 
+def test_bench_train_timed_steps_scales_a_cut_update_to_the_full_one(capsys):
+    import json
+
+    from hmlib.cli import main
+
+    # smoke with these overrides: 3 envs x 16 steps = 48 samples, minibatch 8: 6 steps per epoch, 12 in all
+    prof = "smoke+minibatch_size=8+n_epochs=2"
+    assert main(["bench", "train", "--method", "amorpheus", "--profile", prof, "--threads", "1", "--no-eval",
+                 "--precision", "fp32", "--timed-steps", "2"]) == 0
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert line["timed_gradient_steps"] == 2 and line["gradient_steps"] == 12 and line["timed_epochs"] == 1
+    with pytest.raises(SystemExit, match="not both"):
+        main(["bench", "train", "--profile", prof, "--timed-steps", "2", "--timed-epochs", "1"])
+    with pytest.raises(SystemExit, match=">= 1"):
+        main(["bench", "train", "--profile", prof, "--timed-steps", "0"])
+
+
 def test_runs_record_the_resolved_precision_and_resume_refuses_another(tmp_path, monkeypatch):
     import csv
 

@@ -1,14 +1,18 @@
 """PPO throughput: rollout (simulator + policy inference) and update, end to end.
 
 ``python -m hmlib bench train --method hm-d --profile cpu [--task Walker-v0] [--iterations 1]
-[--precision fp32|bf16|both] [--timed-epochs E]`` builds the profile's training setup (its bodies,
-envs, rollout length, epochs, minibatch), runs one short warm-up, then times ``--iterations`` full
+[--precision fp32|bf16|both] [--timed-epochs E | --timed-steps K]`` builds the profile's training
+setup (its bodies, envs, rollout length, epochs, minibatch), runs one short warm-up, then times ``--iterations`` full
 PPO iterations and one deterministic evaluation of the training bodies. ``--precision`` overrides
 the profile's (default: the profile's, resolved on this machine); ``both`` runs fp32 then bf16 in
 one process on the same setup and ends with the bf16 line plus ``speedup_vs_fp32``.
 ``--timed-epochs E`` (< the profile's epochs) times only E update epochs and scales the update
 time to the profile's epoch count (an update's cost is linear in its gradient steps), to keep
-slow fp32 baselines short. The last line printed is one JSON object (with ``precision``):
+slow fp32 baselines short. ``--timed-steps K`` times about K gradient steps instead: one epoch over
+the rollout's first ``ceil(K * minibatch / envs)`` time steps (every body is in every time step, so
+each minibatch mixes bodies as in the full update), scaled to the full update's gradient steps; for
+models whose one fp32 epoch alone takes many minutes (metamorph). The last line printed is one JSON
+object (with ``precision``):
 
 - ``env_steps_per_s``: env steps / rollout seconds (simulator + policy inference + normalisers);
 - ``samples_per_s``: batch size / (rollout + update) seconds, end to end;
@@ -43,6 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
                         help="compute precision (default: the profile's); both: fp32 then bf16 side by side")
     parser.add_argument("--timed-epochs", type=int, default=None,
                         help="time only this many update epochs and scale to the profile's (default: all)")
+    parser.add_argument("--timed-steps", type=int, default=None,
+                        help="time only about this many gradient steps (one epoch over the rollout's first "
+                             "time steps) and scale to the full update's")
     from hmlib.device import add_device_argument
 
     add_device_argument(parser)
@@ -60,6 +67,14 @@ def _bodies(task: str, n: int, split: str = "train") -> tuple[list[np.ndarray], 
         return [sample_body(rng) for _ in range(n)], "sampled bodies (robot set unavailable)"
 
 
+def _first_steps(ro: Any, t: int) -> Any:
+    """The rollout's first ``t`` time steps ([T, E, ...] fields cut to [t, E, ...]; last_value [E]
+    kept: the update's cost does not depend on it)."""
+    if t >= ro.rewards.shape[0]:
+        return ro
+    return type(ro)(*(f if name == "last_value" else f[:t] for name, f in zip(ro._fields, ro)))
+
+
 def run(args: argparse.Namespace) -> int:
     import os
 
@@ -74,6 +89,11 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit("error: --iterations must be >= 1")
     if args.timed_epochs is not None and not 1 <= args.timed_epochs <= prof.ppo.n_epochs:
         raise SystemExit(f"error: --timed-epochs must be in 1..{prof.ppo.n_epochs}")
+    if args.timed_steps is not None:
+        if args.timed_epochs is not None:
+            raise SystemExit("error: give --timed-epochs or --timed-steps, not both")
+        if args.timed_steps < 1:
+            raise SystemExit("error: --timed-steps must be >= 1")
     try:
         device = check_device(args.device)
     except ValueError as exc:
@@ -108,6 +128,8 @@ def _measure(args: argparse.Namespace, prof: Any, threads: int, precision: str, 
     bodies, source = _bodies(args.task, prof.n_train_bodies)
     cfg = replace(prof.ppo, precision=precision)
     timed_cfg = cfg if args.timed_epochs is None else replace(cfg, n_epochs=args.timed_epochs)
+    if args.timed_steps is not None:
+        timed_cfg = replace(cfg, n_epochs=1)
     env = make_vecenv(args.task, bodies, cfg.n_envs, args.seed, threads, sim_arch(device))
     model = build_model(args.method, env.global_dim, dict(prof.model_overrides)).to(device)
     trainer = PPOTrainer(env, model, bodies, cfg, seed=args.seed, device=device)
@@ -118,14 +140,20 @@ def _measure(args: argparse.Namespace, prof: Any, threads: int, precision: str, 
     trainer.cfg = timed_cfg
     rollout_s = update_s = 0.0
     steps = 0
-    scale = cfg.n_epochs / timed_cfg.n_epochs
+    mb = min(cfg.minibatch_size, cfg.n_steps * env.num_envs)
+    full_steps = cfg.n_epochs * ((cfg.n_steps * env.num_envs) // mb)
+    t_cut = cfg.n_steps
+    if args.timed_steps is not None:  # time steps whose pooled batch holds about K minibatches
+        t_cut = min(cfg.n_steps, -(-args.timed_steps * mb // env.num_envs))
     for _ in range(args.iterations):
         t0 = time.perf_counter()
         ro = trainer.collect()
         t1 = time.perf_counter()
-        stats = trainer.update(ro)
+        stats = trainer.update(_first_steps(ro, t_cut))
         t2 = time.perf_counter()
         rollout_s += t1 - t0
+        scale = (full_steps / max(stats["gradient_steps"], 1) if args.timed_steps is not None
+                 else cfg.n_epochs / timed_cfg.n_epochs)
         update_s += (t2 - t1) * scale
         steps = int(round(stats["gradient_steps"] * scale))
     n_iter = args.iterations
@@ -148,6 +176,7 @@ def _measure(args: argparse.Namespace, prof: Any, threads: int, precision: str, 
         "bench": "train", "method": args.method, "profile": prof.name, "task": args.task, "precision": precision,
         "bodies": len(bodies), "body_source": source, "num_envs": env.num_envs, "n_steps": cfg.n_steps,
         "batch": batch, "n_epochs": cfg.n_epochs, "timed_epochs": timed_cfg.n_epochs,
+        "timed_gradient_steps": int(stats["gradient_steps"]),
         "minibatch_size": cfg.minibatch_size, "gradient_steps": steps,
         "iterations_timed": n_iter,
         "env_steps_per_s": round(batch * n_iter / rollout_s, 1),
