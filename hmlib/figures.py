@@ -135,9 +135,10 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
         if not len(s_t):
             ax.text(0.5, 0.5, "no results", ha="center", va="center", transform=ax.transAxes, color="0.5")
     cols = flat[0].get_gridspec().ncols
-    for i, ax in enumerate(flat[: len(tasks)]):
-        if i % cols == 0:  # the first panel of each row: long labels would run into the neighbour panel
-            ax.set_ylabel(ylabel)
+    if len(tasks) > cols:  # several rows: one label for the figure (per row, long labels overlap)
+        fig.supylabel(ylabel, fontsize="medium")
+    elif len(tasks):  # one row: on its first panel (on every panel it would run into the neighbour)
+        flat[0].set_ylabel(ylabel)
     from matplotlib.lines import Line2D
     legend = [h for (m, _r), h in sorted(handles.items(), key=lambda kv: (list(methods).index(kv[0][0]),
                                                                          str(kv[0][1])))]

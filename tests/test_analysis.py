@@ -225,6 +225,18 @@ def test_a_change_of_seed_set_breaks_the_curve():
     assert "seed set changes" not in [t.get_text() for t in one.legends[0].get_texts()]
 
 
+def test_curves_label_the_y_axis_once_per_figure_when_panels_wrap():
+    import hmlib
+
+    s = R.aggregate(_rows())
+    tasks = list(hmlib.TASKS)                       # 5 panels: two rows
+    fig = F.plot_curves(s, None, tasks, ["hm-d"], ylabel="the y label")
+    assert fig._supylabel is not None and fig._supylabel.get_text() == "the y label"
+    assert [ax.get_ylabel() for ax in fig.axes if ax.get_ylabel()] == []   # no per-row labels to overlap
+    one = F.plot_curves(s, None, ["Walker-v0"], ["hm-d"], ylabel="the y label")
+    assert one.axes[0].get_ylabel() == "the y label" and one._supylabel is None
+
+
 def test_final_returns_table_ours_vs_paper():
     # seed 1 stops at iteration 1: the final iteration every seed reached is 1
     df = pd.concat([_rows(seed=0, iters=(0, 1, 2)), _rows(seed=1, iters=(0, 1), ret=lambda it, b: it + b + 1)])
