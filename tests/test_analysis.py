@@ -231,10 +231,10 @@ def test_curves_label_the_y_axis_once_per_figure_when_panels_wrap():
     s = R.aggregate(_rows())
     tasks = list(hmlib.TASKS)                       # 5 panels: two rows
     fig = F.plot_curves(s, None, tasks, ["hm-d"], ylabel="the y label")
-    assert fig._supylabel is not None and fig._supylabel.get_text() == "the y label"
+    assert fig.get_supylabel() == "the y label"
     assert [ax.get_ylabel() for ax in fig.axes if ax.get_ylabel()] == []   # no per-row labels to overlap
     one = F.plot_curves(s, None, ["Walker-v0"], ["hm-d"], ylabel="the y label")
-    assert one.axes[0].get_ylabel() == "the y label" and one._supylabel is None
+    assert one.axes[0].get_ylabel() == "the y label" and one.get_supylabel() == ""
 
 
 def test_final_returns_table_ours_vs_paper():
