@@ -12,12 +12,12 @@ import sys
 
 # name -> (module, help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "train": ("hmlib.experiments", "train one (task, method, seed) run"),
-    "transfer": ("hmlib.experiments", "zero-shot + fine-tuning of a trained run on the unseen bodies"),
-    "zeroshot": ("hmlib.experiments", "zero-shot evaluation of a training checkpoint on the unseen bodies"),
-    "attention": ("hmlib.experiments", "attention matrices and stable rank over a Pusher rollout"),
+    "train": ("hmlib.experiments.commands", "train one (task, method, seed) run"),
+    "transfer": ("hmlib.experiments.commands", "zero-shot + fine-tuning of a trained run on the unseen bodies"),
+    "zeroshot": ("hmlib.experiments.commands", "zero-shot evaluation of a training checkpoint on the unseen bodies"),
+    "attention": ("hmlib.experiments.commands", "attention matrices and stable rank over a Pusher rollout"),
     "sweep": ("hmlib.sweep", "the grid of runs: plan, then run here (process pool) or on Slurm (submitit)"),
-    "export": ("hmlib.experiments", "write a run's policy file (results/policies/...) from its checkpoint"),
+    "export": ("hmlib.experiments.commands", "write a run's policy file (results/policies/...) from its checkpoint"),
     "evaluate": ("hmlib.policies", "evaluate an exported policy on its own or any bodies (table, CSV, GIFs)"),
     "gallery": ("hmlib.gallery", "GIFs of every exported policy (figures/gallery/)"),
     "fidelity": ("hmlib.fidelity", "our curves (and ablations) against the paper's, per iteration; the fidelity gate"),

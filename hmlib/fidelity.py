@@ -27,8 +27,9 @@ from typing import Any, Sequence
 import pandas as pd
 
 from hmlib.config import REDUCED_PROFILES, base_profile_name
-from hmlib.results import (load_paper_curves, paper_at, paper_through, per_seed_curves, profile_label, read_results,
-                           read_stats, to_markdown)
+from hmlib.labels import profile_label
+from hmlib.results import load_paper_curves, read_results, read_stats
+from hmlib.tables import paper_at, paper_through, per_seed_curves, to_markdown
 
 GATE_ITERATION: int = 50
 GATE_FRACTION: float = 0.5

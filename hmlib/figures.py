@@ -1,4 +1,5 @@
-"""Figures: every plot of the notebooks, drawn from what :mod:`hmlib.results` loads (matplotlib).
+"""Figures: every plot of the notebooks, drawn from what :mod:`hmlib.results` loads and
+:mod:`hmlib.tables` aggregates (matplotlib).
 
 Training and transfer curves (Fig. 3, 4), zero-shot bars, the attention figures and rollout GIF
 (Fig. 5), the tasks, robot sets and simulator-vs-Evogym replays (Fig. 2). ``save_figure`` writes
@@ -15,7 +16,10 @@ import pandas as pd
 
 import hmlib
 from hmlib import TASKS
-from hmlib.results import METHOD_COLORS, METHOD_LABELS, METRICS, PROJECT_ROOT, AttentionRun, paper_through, stable_rank
+from hmlib.attention_results import AttentionRun, stable_rank
+from hmlib.labels import METHOD_COLORS, METHOD_LABELS
+from hmlib.params import METRICS, PROJECT_ROOT
+from hmlib.tables import paper_through
 
 
 # --------------------------------------------------------------------------- figures
@@ -76,7 +80,7 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
                 paper_x: str = "iteration", mark_zero: bool = False, x_max: float | None = None):
     """One panel per task: our mean over seeds (line) ± std (band), the paper's mean faintly (dashed).
 
-    ``x_max`` (the profile's last iteration, :meth:`hmlib.results.Params.horizon`): every panel spans
+    ``x_max`` (the profile's last iteration, :meth:`hmlib.params.Params.horizon`): every panel spans
     0..x_max and shows the paper's curve over that range only, with or without results of ours
     (``paper_x`` "iteration"); None: each panel spans its own results.
 
@@ -215,7 +219,7 @@ def plot_zero_shot_per_body(per_body: pd.DataFrame, tasks: Sequence[str], method
                             title: str = "", ylabel: str = "zero-shot return (unseen body)"):
     """Per task, two panels: each unseen body's zero-shot return against its voxels and against its
     actuators, one colour per method (seeds as separate points). ``per_body``:
-    :func:`hmlib.results.zero_shot_per_body`. A task without rows says so in its panels."""
+    :func:`hmlib.tables.zero_shot_per_body`. A task without rows says so in its panels."""
     plt = _plt()
     fig, axes = plt.subplots(len(tasks), 2, figsize=(8.0, 2.6 * len(tasks)), squeeze=False)
     for i, task in enumerate(tasks):
@@ -253,15 +257,23 @@ def plot_zero_shot_per_body(per_body: pd.DataFrame, tasks: Sequence[str], method
 
 def _mark_peak_and_valley(ax: Any, run: AttentionRun, sr: np.ndarray, *, vlines: bool,
                           ylabel: str) -> tuple[tuple[str, int, str], ...]:
-    """Mark the run's peak and valley steps on a stable-rank-vs-step axis (dot, label, optionally a
-    vertical line), then label and grid the axis. Returns the marks as (name, step, colour)."""
+    """Mark the run's peak and valley steps on a stable-rank-vs-step axis (dot, label inside the
+    frame, optionally a vertical line), shade the start-up left out of their search, then label and
+    grid the axis. Returns the marks as (name, step, colour)."""
     marks = (("peak", run.peak_step, "#d62728"), ("valley", run.valley_step, "#1f77b4"))
+    n = max(len(sr), 1)
+    if run.start_up:
+        ax.axvspan(-0.5, min(run.start_up, n) - 0.5, color="0.85", alpha=0.6, lw=0, zorder=0,
+                   label=f"start-up (first {run.start_up} steps, not searched)")
     for name, step, c in marks:
         if vlines:
             ax.axvline(step, color=c, ls=":", lw=1.2)
         ax.plot([step], [sr[step]], "o", color=c)
-        ax.annotate(f"{name} (step {step})", (step, sr[step]), textcoords="offset points", xytext=(4, 6),
-                    color=c, fontsize=8)
+        right = step > 0.7 * n                       # keep the label inside the frame
+        ax.annotate(f"{name} (step {step})", (step, sr[step]), textcoords="offset points",
+                    xytext=(-5 if right else 5, 6 if name == "peak" else -12), ha="right" if right else "left",
+                    color=c, fontsize=8, annotation_clip=True)
+    ax.margins(x=0.01, y=0.18)
     ax.set_xlabel("rollout step")
     ax.set_ylabel(ylabel)
     ax.ticklabel_format(axis="y", useOffset=False)
@@ -270,20 +282,20 @@ def _mark_peak_and_valley(ax: Any, run: AttentionRun, sr: np.ndarray, *, vlines:
 
 
 def plot_stable_rank(run: AttentionRun, title: str = ""):
-    """Stable rank of the attention matrix vs rollout step (one line per layer of the CSV),
-    with the npz's layer (recomputed from its matrices) bold and the peak and valley marked."""
+    """Stable rank vs rollout step, one line per layer (the layer of the npz's matrices bold), the
+    peak and valley of that layer marked."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(7.5, 3.0))
-    t = run.table
-    for layer, g in t.groupby("layer"):
-        g = g.sort_values("step")
-        ax.plot(g["step"], g["stable_rank"], lw=1.0, alpha=0.5, label=f"layer {layer} (results csv)")
+    fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    wide = run.stable_rank_layers                   # [T, L]
+    chosen = run.layer
+    for j, layer in enumerate(run.layers):
+        bold = layer == chosen
+        ax.plot(np.arange(len(wide)), wide[:, j], lw=1.6 if bold else 1.0, alpha=1.0 if bold else 0.55,
+                color="k" if bold else None, label=f"layer {layer}" + (" (matrices below)" if bold else ""))
     sr = np.atleast_1d(stable_rank(run.attention))
-    ax.plot(np.arange(len(sr)), sr, color="k", lw=1.6, label="matrices in the npz")
     _mark_peak_and_valley(ax, run, sr, vlines=True, ylabel="stable rank  $\\|A\\|_F^2 / \\|A\\|_2^2$")
-    ax.legend(fontsize=7, frameon=False, loc="best")
-    if title:
-        ax.set_title(title)
+    ax.legend(fontsize=7, frameon=False, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=4)
+    ax.set_title(title + (f"\n{run.where()}" if run.where() else ""), fontsize=9)
     fig.tight_layout()
     return fig
 
@@ -343,7 +355,8 @@ def plot_attention_figure(run: AttentionRun, title: str = ""):
     ax = fig.add_subplot(gs[0, :])
     sr = np.atleast_1d(stable_rank(run.attention))
     ax.plot(np.arange(len(sr)), sr, color="k", lw=1.4)
-    marks = _mark_peak_and_valley(ax, run, sr, vlines=False, ylabel="stable rank")
+    marks = _mark_peak_and_valley(ax, run, sr, vlines=False,
+                                  ylabel="stable rank" + ("" if run.layer is None else f", layer {run.layer}"))
     try:
         scene, pos, hide = attention_positions(run)
     except (ImportError, ValueError) as exc:
@@ -373,8 +386,8 @@ def plot_attention_figure(run: AttentionRun, title: str = ""):
         ax_a.set_xticks(range(0, 25, 5))
         ax_a.set_yticks(range(0, 25, 5))
     fig.colorbar(im, ax=att_axes, shrink=0.8, label="attention weight")
-    if title:
-        fig.suptitle(title)
+    if title or run.where():
+        fig.suptitle("\n".join(t for t in (title, run.where()) if t), fontsize=10)
     return fig
 
 

@@ -22,7 +22,9 @@ import numpy as np
 import hmlib
 from hmlib.device import add_device_argument, check_device
 from hmlib.precision import add_precision_argument
-from hmlib.results import policy_path, resolve_robots, shown_path
+from hmlib.params import shown_path
+from hmlib.robots import resolve_robots
+from hmlib.storage import policy_path
 
 GALLERY_DIR = "gallery"
 MAX_GIF_BYTES = 600_000   # embedded (base64) in notebooks 01 and 02: keeps each executed notebook under 5 MB
@@ -147,7 +149,7 @@ def make_gallery(results_dir: str | Path = "results", figures_dir: str | Path = 
 
 
 def for_notebook(params: Any, finetune: bool, max_steps: int | None = None) -> list[Path]:
-    """The gallery of the runs a notebook plots (``params``: :class:`hmlib.results.Params`): made or
+    """The gallery of the runs a notebook plots (``params``: :class:`hmlib.params.Params`): made or
     updated under ``params.figures_dir/gallery``, of the notebook's robot sets (``params.robots``);
     prints a note when there is no exported policy."""
     robots = getattr(params, "robots", "default")

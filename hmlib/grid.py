@@ -21,8 +21,8 @@ import numpy as np
 import hmlib
 from hmlib.config import Profile, base_profile_name, get_profile, parse_overrides, profile_with_overrides
 from hmlib.costs import CPU_KINDS, STAGE_STARTUP_S, cost, machine_kind
-from hmlib.experiments import (HM_METHODS, checkpoint_path, policy_exported, policy_fine_tunable, read_rows,
-                               read_status, result_path, rows_complete, validate)
+from hmlib.experiments import HM_METHODS, policy_exported, policy_fine_tunable, rows_complete, validate
+from hmlib.storage import checkpoint_path, read_rows, read_status, result_path
 from hmlib.robots import resolve_robots
 
 try:  # submitit is pinned in environment.txt; the local executor works without it
@@ -128,10 +128,12 @@ def plan_chain(task: str, method: str, seed: int, prof: Profile, stages: Sequenc
                 plan.forced.append(s)  # train/transfer leave complete rows alone unless told to start over
             else:
                 plan.reason[s] = "not complete" if s == "attention" else "start (no checkpoint)"
-        needs_trained = [s for s in plan.run if s == "attention" or (s == "transfer" and not policy_fine_tunable(
-            results_dir, prof, task, method, seed, robots))]  # a policy file with its critic starts fine-tuning
+        exported = policy_exported(results_dir, prof.name, task, method, seed, False, robots)
+        needs_trained = [s for s in plan.run  # attention reads the policy file; one with its critic starts fine-tuning
+                         if (s == "attention" and not exported) or (s == "transfer" and not policy_fine_tunable(
+                             results_dir, prof, task, method, seed, robots))]
         if needs_trained and "train" in plan.skipped and not ck_done["train"]:
-            # complete in the committed results, but transfer / attention need its checkpoint
+            # complete in the committed results, but transfer / attention need its checkpoint or policy
             plan.skipped.remove("train")
             plan.run.insert(0, "train")
             plan.reason["train"] = f"its checkpoint is needed by {' and '.join(needs_trained)}"

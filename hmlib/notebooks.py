@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from hmlib.results import PROJECT_ROOT, shown_path
+from hmlib.params import PROJECT_ROOT, shown_path
 
 NOTEBOOK_DIR = PROJECT_ROOT / "notebooks"
 EXECUTED_DIR = NOTEBOOK_DIR / "executed"

@@ -1,7 +1,7 @@
 """Exported policies: the file format, loading, and evaluating a trained controller on any bodies.
 
 A policy file (``results/policies/<profile>/<robots>/<task>/<method>/seed<S>[-finetune].pt``, see
-:func:`hmlib.results.policy_path`; written by :func:`hmlib.experiments.export_policy` at the end of
+:func:`hmlib.storage.policy_path`; written by :func:`hmlib.experiments.export_policy` at the end of
 every finished training and fine-tuning run) is a dict of plain tensors / str / int / float /
 lists / dicts, loadable with ``torch.load(weights_only=True)``:
 
@@ -594,7 +594,7 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """``python -m hmlib evaluate``; ValueError -> message on stderr, exit 2."""
-    from hmlib.results import policy_path
+    from hmlib.storage import policy_path
 
     try:
         device = check_device(getattr(args, "device", "cpu"))

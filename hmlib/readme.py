@@ -34,15 +34,15 @@ def headline_table(results_dir: str | Path = "results", profile: str = PROFILE) 
     stochastic (the paper's protocol, mean over seeds), paper (its curve there), ratio
     (stochastic / paper), deterministic, zero_shot_stochastic, zero_shot_deterministic (the frozen
     policy on the unseen bodies at that iteration; empty where not measured)."""
-    from hmlib import results as R
+    from hmlib import results as R, tables as T
 
     train = R.read_results(results_dir, "train", TASKS, METHODS, None, profile, "default")
     cols = ["task", "method", "robots", "iteration", "seeds", "stochastic", "paper", "ratio", "deterministic",
             "zero_shot_stochastic", "zero_shot_deterministic"]
     if train.empty:
         return pd.DataFrame(columns=cols)
-    at = R.at_iterations_table(train, ITERATIONS)
-    zs = R.zero_shot_table(R.read_results(results_dir, "zeroshot", TASKS, METHODS, None, profile, "default"),
+    at = T.at_iterations_table(train, ITERATIONS)
+    zs = T.zero_shot_table(R.read_results(results_dir, "zeroshot", TASKS, METHODS, None, profile, "default"),
                            None, ITERATIONS).set_index(["task", "method", "robots", "iteration"])
     out = []
     for r in at.itertuples(index=False):
@@ -57,7 +57,7 @@ def headline_table(results_dir: str | Path = "results", profile: str = PROFILE) 
 
 def results_block(results_dir: str | Path = "results", profile: str = PROFILE) -> str:
     """The Markdown between :data:`BEGIN` and :data:`END` (markers included)."""
-    from hmlib.results import to_markdown
+    from hmlib.tables import to_markdown
 
     table = headline_table(results_dir, profile)
     head = ("| task | method | robots | iteration | seeds | ours, stochastic | paper | ours / paper | "

@@ -1,5 +1,18 @@
-"""Durable files of the runs: atomic writes, the results CSVs (locked appends and rewrites, rows
-of files that predate a column), checkpoints and the stages' status sidecars.
+"""Durable files of the runs: where each lives, atomic writes, the results CSVs (locked appends
+and rewrites, rows of files that predate a column), checkpoints and the stages' status sidecars.
+
+The layout (the one place that says it; runners write it, :mod:`hmlib.results` reads it):
+
+- ``results/train/<task>/<method>/seed<S>.csv``     phase "train",    split "train"
+- ``results/transfer/<task>/<method>/seed<S>.csv``  phase "finetune", split "unseen"; iteration 0 = zero-shot
+- ``results/zeroshot/<task>/<method>/seed<S>.csv``  phase "zeroshot": the frozen policy at each training evaluation
+- ``results/stats/<train|transfer>/<task>/<method>/seed<S>.csv``: per-iteration PPO diagnostics
+- ``results/attention/<task>/<method>/seed<S>.csv`` (+ ``.npz``): stable rank per rollout step and layer
+- ``results/policies/<profile>/<robots>/<task>/<method>/seed<S>[-finetune].pt``: exported policies
+  (:mod:`hmlib.policies`); profile and robot set are folder levels (as in ``checkpoints/``)
+  because a CSV holds rows of several profiles and robot sets while a file holds one policy
+- ``checkpoints/<profile>/<robots>/<task>/<method>/seed<S>/``: ``latest.pt``, ``best.pt``,
+  ``finetune_*.pt`` and the ``*.json`` status of each stage
 
 Every write is atomic (a temporary file in the same folder, fsync, rename) or an fsynced append
 under an exclusive lock, so a run killed at any moment leaves whole files, and two runs sharing a
@@ -17,7 +30,73 @@ import os
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
-from hmlib.results import RESULT_COLUMNS
+from hmlib.robots import resolve_robots
+
+
+# ----------------------------------------------------------------------------- layout
+
+KINDS: dict[str, tuple[str, str]] = {  # kind -> (phase, split)
+    "train": ("train", "train"),
+    "transfer": ("finetune", "unseen"),
+    "zeroshot": ("zeroshot", "unseen"),  # the frozen policy at each training evaluation (iteration: training's)
+}
+#: the kinds of run that write per-iteration PPO diagnostics (zero-shot rows come from training's)
+STATS_KINDS: tuple[str, ...] = ("train", "transfer")
+#: columns of a train/transfer CSV, in the order :mod:`hmlib.experiments` writes them
+RESULT_COLUMNS: tuple[str, ...] = (
+    "task", "method", "seed", "profile", "robots", "phase", "iteration", "env_steps", "body", "split",
+    "eval_return", "eval_return_stochastic", "precision", "wall_s", "version",
+)
+#: columns of a per-iteration PPO diagnostics CSV (``<results>/stats/<train|transfer>/<task>/<method>/seed<S>.csv``):
+#: means over the update's minibatches, the rollout's mean raw reward, episodes ended, seconds
+STATS_COLUMNS: tuple[str, ...] = (
+    "task", "method", "seed", "profile", "robots", "phase", "iteration", "env_steps", "pg_loss", "v_loss",
+    "approx_kl", "clipfrac", "explained_variance", "grad_norm", "mean_raw_reward", "episodes_done",
+    "rollout_s", "update_s", "precision", "version",
+)
+#: columns of an attention CSV as written; ``robots`` and ``train_iteration`` (how far the training
+#: run had trained when analysed) are optional when reading (older files lack them)
+ATTENTION_COLUMNS: tuple[str, ...] = (
+    "task", "method", "seed", "profile", "robots", "train_iteration", "body", "step", "layer", "stable_rank",
+    "reward", "version",
+)
+OPTIONAL_ATTENTION_COLUMNS = ("robots", "train_iteration")
+
+
+def result_path(results_dir: str | Path, kind: str, task: str, method: str, seed: int, ext: str = "csv") -> Path:
+    """``<results_dir>/<kind>/<task>/<method>/seed<seed>.<ext>``."""
+    if kind not in (*KINDS, "attention"):
+        raise ValueError(f"unknown results kind {kind!r}; known: {', '.join((*KINDS, 'attention'))}")
+    return Path(results_dir) / kind / task / method / f"seed{int(seed)}.{ext}"
+
+
+def policy_path(results_dir: str | Path, profile: str, task: str, method: str, seed: int,
+                finetune: bool = False, robots: str | None = None) -> Path:
+    """``<results_dir>/policies/<profile>/<robots>/<task>/<method>/seed<S>[-finetune].pt`` (an
+    exported policy; ``robots`` None / "default": the task's default set, as the runs resolve it).
+
+    Profile and robot set are folder levels, as in ``checkpoints/`` (unlike the CSVs, which hold
+    rows of several profiles and robot sets): one file holds one policy."""
+    return Path(results_dir) / "policies" / str(profile) / resolve_robots(task, robots) / task / method / \
+        f"seed{int(seed)}{'-finetune' if finetune else ''}.pt"
+
+
+def stats_path(results_dir: str | Path, kind: str, task: str, method: str, seed: int) -> Path:
+    """``<results_dir>/stats/<kind>/<task>/<method>/seed<seed>.csv``: the per-iteration PPO
+    diagnostics (:data:`STATS_COLUMNS`) of a train or transfer run, beside its evaluation rows."""
+    if kind not in STATS_KINDS:
+        raise ValueError(f"unknown results kind {kind!r} for diagnostics; known: {', '.join(STATS_KINDS)}")
+    return result_path(Path(results_dir) / "stats", kind, task, method, seed)
+
+
+def checkpoint_path(checkpoint_dir: str | Path, profile: str, task: str, method: str, seed: int,
+                    robots: str | None = None) -> Path:
+    """``<checkpoints>/<profile>/<robots>/<task>/<method>/seed<S>/`` (``robots`` None: the task's
+    default set). The one place that lays out checkpoints: robot sets and profiles never share one."""
+    return Path(checkpoint_dir) / profile / resolve_robots(task, robots) / task / method / f"seed{seed}"
+
+
+# ----------------------------------------------------------------------------- files
 
 #: what rows written before a column existed read as (made with the generated set, no stochastic eval)
 LEGACY_DEFAULTS: dict[str, str] = {"robots": "hmlib", "eval_return_stochastic": "", "precision": "fp32"}

@@ -51,7 +51,8 @@ from typing import TYPE_CHECKING, Any, Sequence
 import hmlib
 from hmlib.config import Profile, threads_from_env
 from hmlib.device import check_device
-from hmlib.experiments import KNOWN_METHODS, checkpoint_path
+from hmlib.experiments import KNOWN_METHODS
+from hmlib.storage import checkpoint_path
 from hmlib.grid import DEFAULT_LOG_DIR, EXECUTORS, STAGES, ChainPlan, chain_job, grid_chains, plan_chain, print_plan
 
 if TYPE_CHECKING:
@@ -148,10 +149,10 @@ def _run_local(todo: Sequence[ChainPlan], prof: Profile, results_dir: str | Path
 def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     """Options of ``sweep``."""
     from hmlib.device import add_device_argument
-    from hmlib.experiments import _nonneg_int, _pos_int, add_run_arguments
+    from hmlib.experiments.commands import add_run_arguments, nonneg_int, pos_int
 
     add_run_arguments(parser, set_note="every run of the sweep gets it")
-    parser.add_argument("--threads", type=_pos_int, default=None,
+    parser.add_argument("--threads", type=pos_int, default=None,
                         help="local: threads in total, split over the workers (default HMLIB_THREADS or 2); "
                              "submitit: the default of --cpus")
     add_device_argument(parser)
@@ -159,9 +160,9 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--tasks", nargs="+", default=None, choices=list(hmlib.TASKS), help="default: all 5")
     parser.add_argument("--methods", nargs="+", default=None, choices=list(KNOWN_METHODS),
                         help="default: " + " ".join(hmlib.METHODS))
-    parser.add_argument("--seeds", nargs="+", type=_nonneg_int, default=None, help="default: the profile's")
+    parser.add_argument("--seeds", nargs="+", type=nonneg_int, default=None, help="default: the profile's")
     parser.add_argument("--stages", nargs="+", default=list(STAGES), choices=list(STAGES))
-    parser.add_argument("--workers", type=_pos_int, default=1, help="local: parallel chains (threads are split)")
+    parser.add_argument("--workers", type=pos_int, default=1, help="local: parallel chains (threads are split)")
     parser.add_argument("--executor", default="local", choices=list(EXECUTORS),
                         help="local (process pool, default), slurm (submitit job array), submitit-local "
                              "(the slurm path's jobs as subprocesses here)")

@@ -1,6 +1,6 @@
 """Test helper: policy files of untrained models (no training, no simulation), for the policy and
 notebook tests. ``fake_checkpoint`` mimics what hmlib.experiments saves; ``fake_policy`` writes
-the exported file where ``hmlib.results.policy_path`` puts it."""
+the exported file where ``hmlib.storage.policy_path`` puts it."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hmlib import storage
 from hmlib import experiments as ex
 from hmlib import policies
 from hmlib.config import get_profile
@@ -44,6 +45,6 @@ def fake_policy(results_dir: Path, task: str, method: str, seed: int = 0, profil
     prof = get_profile(profile)
     train = ex.robot_bodies(task, "train", prof.n_train_bodies, robots)
     unseen = ex.robot_bodies(task, "unseen", prof.n_unseen_bodies, robots)
-    path = ex.policy_path(results_dir, profile, task, method, seed, finetune, robots=robots)
-    ex.save_checkpoint(path, policies.from_checkpoint(ck, train, unseen))
+    path = storage.policy_path(results_dir, profile, task, method, seed, finetune, robots=robots)
+    storage.save_checkpoint(path, policies.from_checkpoint(ck, train, unseen))
     return path

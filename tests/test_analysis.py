@@ -1,4 +1,5 @@
-"""hmlib.results (results -> tables), hmlib.figures (plots) and hmlib.sim.render, against the fixture results."""
+"""hmlib.params (notebook parameters), hmlib.results (loading), hmlib.tables (tables), hmlib.launch (run=True),
+hmlib.figures (plots) and hmlib.sim.render, against the fixture results."""
 from __future__ import annotations
 
 import shutil
@@ -13,7 +14,9 @@ import pandas as pd
 import pytest
 
 from hmlib import METHODS, TASKS
-from hmlib import figures as F, results as R
+from hmlib import attention_results as A, figures as F, results as R, storage, tables as T
+from hmlib.launch import experiment_command, run_missing
+from hmlib.params import PROJECT_ROOT, Params, check_params, resolve_path
 
 FIX = Path(__file__).parent / "fixtures" / "results"
 GOLDEN = Path(__file__).parent / "fixtures" / "golden"
@@ -22,13 +25,13 @@ FIX_TASKS = ("Walker-v0", "Pusher-v0")
 
 @pytest.fixture()
 def params(tmp_path):
-    return R.check_params("smoke", list(FIX_TASKS), None, None, FIX, tmp_path / "fig")
+    return check_params("smoke", list(FIX_TASKS), None, None, FIX, tmp_path / "fig")
 
 
 def _rows(task="Walker-v0", method="hm-d", seed=0, iters=(0, 1), bodies=2, ret=lambda it, b: it + b,
           profile="smoke", kind="train", robots="paper"):
     """Rows of one run; ``robots=None``: a file from before the robots column (no stochastic either)."""
-    phase, split = R.KINDS[kind]
+    phase, split = storage.KINDS[kind]
     df = pd.DataFrame([dict(task=task, method=method, seed=seed, profile=profile, phase=phase, iteration=it,
                             env_steps=10 * it, body=b, split=split, eval_return=float(ret(it, b)), wall_s=0.0,
                             version="test") for it in iters for b in range(bodies)])
@@ -37,7 +40,7 @@ def _rows(task="Walker-v0", method="hm-d", seed=0, iters=(0, 1), bodies=2, ret=l
 
 def _write(root: Path, df: pd.DataFrame, kind="train"):
     t, m, s = df["task"].iloc[0], df["method"].iloc[0], int(df["seed"].iloc[0])
-    p = R.result_path(root, kind, t, m, s)
+    p = storage.result_path(root, kind, t, m, s)
     p.parent.mkdir(parents=True, exist_ok=True)
     df.to_csv(p, index=False)
     return p
@@ -46,14 +49,14 @@ def _write(root: Path, df: pd.DataFrame, kind="train"):
 # ----------------------------------------------------------------------------- parameters
 
 def test_check_params_defaults_and_normalisation(tmp_path):
-    p = R.check_params("smoke", "all", "all", "all", FIX, tmp_path / "f")
+    p = check_params("smoke", "all", "all", "all", FIX, tmp_path / "f")
     assert p.tasks == TASKS and p.methods == METHODS and p.seeds is None
     assert (tmp_path / "f").is_dir() and p.results_dir == FIX
-    p = R.check_params("cpu", "Walker-v0,Pusher-v0", ["hm-d", "hm-nd"], [1, 0, 1], FIX, tmp_path)
+    p = check_params("cpu", "Walker-v0,Pusher-v0", ["hm-d", "hm-nd"], [1, 0, 1], FIX, tmp_path)
     assert p.tasks == ("Walker-v0", "Pusher-v0") and p.methods == ("hm-d", "hm-nd") and p.seeds == (1, 0)
-    assert R.check_params("paper", seeds=3, results_dir=FIX, figures_dir=tmp_path).seeds == (3,)
+    assert check_params("paper", seeds=3, results_dir=FIX, figures_dir=tmp_path).seeds == (3,)
     # what `papermill -p tasks '[...]'` passes: a string holding a list
-    p = R.check_params("smoke", '["Walker-v0", "Pusher-v0"]', "hm-d", "[0, 2]", FIX, tmp_path)
+    p = check_params("smoke", '["Walker-v0", "Pusher-v0"]', "hm-d", "[0, 2]", FIX, tmp_path)
     assert p.tasks == ("Walker-v0", "Pusher-v0") and p.methods == ("hm-d",) and p.seeds == (0, 2)
 
 
@@ -76,18 +79,18 @@ def test_check_params_rejects_bad_values(tmp_path, kwargs, message):
     args = dict(profile="smoke", results_dir=FIX, figures_dir=tmp_path)
     args.update(kwargs)
     with pytest.raises(ValueError) as exc:
-        R.check_params(**args)
+        check_params(**args)
     assert message in str(exc.value)
 
 
 def test_check_params_run_creates_results_dir(tmp_path):
-    p = R.check_params("smoke", results_dir=tmp_path / "new", figures_dir=tmp_path / "f", run=True)
+    p = check_params("smoke", results_dir=tmp_path / "new", figures_dir=tmp_path / "f", run=True)
     assert p.run and (tmp_path / "new").is_dir()
 
 
 def test_relative_paths_are_project_relative():
-    assert R.resolve_path("results") == R.PROJECT_ROOT / "results"
-    assert R.resolve_path("/abs/x") == Path("/abs/x")
+    assert resolve_path("results") == PROJECT_ROOT / "results"
+    assert resolve_path("/abs/x") == Path("/abs/x")
 
 
 # ----------------------------------------------------------------------------- loading
@@ -95,7 +98,7 @@ def test_relative_paths_are_project_relative():
 def test_read_fixture_results(params):
     df = R.load_results(params, "train")
     assert len(df) == 2 * 4 * 2 * 3 * 3  # tasks x methods x seeds x iterations x bodies
-    assert list(df.columns[: len(R.RESULT_COLUMNS)]) == list(R.RESULT_COLUMNS)
+    assert list(df.columns[: len(storage.RESULT_COLUMNS)]) == list(storage.RESULT_COLUMNS)
     assert df["iteration"].dtype == np.int64 and set(df["profile"]) == {"smoke"}
     tr = R.load_results(params, "transfer")
     assert set(tr["split"]) == {"unseen"} and set(tr["iteration"]) == {0, 2}
@@ -106,12 +109,12 @@ def test_missing_runs_and_profile_filter(tmp_path):
     root = tmp_path / "res"
     _write(root, _rows(seed=0))
     _write(root, _rows(seed=1, profile="cpu"))
-    p = R.check_params("smoke", ["Walker-v0"], ["hm-d", "hm-n"], [0, 1], root, tmp_path / "f")
+    p = check_params("smoke", ["Walker-v0"], ["hm-d", "hm-n"], [0, 1], root, tmp_path / "f")
     assert R.missing_runs(p, "train") == [("Walker-v0", "hm-d", 1), ("Walker-v0", "hm-n", 0),
                                           ("Walker-v0", "hm-n", 1)]
     df = R.load_results(p, "train")
     assert set(df["seed"]) == {0}
-    p2 = R.check_params("paper", ["Walker-v0"], ["hm-d"], None, root, tmp_path / "f")
+    p2 = check_params("paper", ["Walker-v0"], ["hm-d"], None, root, tmp_path / "f")
     with pytest.raises(ValueError, match=r"no train results of profile 'paper'.*profile\(s\) \['cpu', 'smoke'\]"):
         R.load_results(p2, "train")
     assert R.load_results(p2, "train", require=False).empty
@@ -124,14 +127,14 @@ def test_old_files_without_robots_or_stochastic_read_as_hmlib_and_nan(tmp_path, 
     df = R.read_results(root, "train", ["Walker-v0"], ["hm-d"])
     assert set(df["robots"]) == {"hmlib"} and df["eval_return_stochastic"].isna().all()
     # Walker's default set is the paper's: the old rows are not mixed in; robots="hmlib" shows them
-    p = R.check_params("smoke", ["Walker-v0"], ["hm-d"], None, root, tmp_path / "f")
+    p = check_params("smoke", ["Walker-v0"], ["hm-d"], None, root, tmp_path / "f")
     with pytest.raises(ValueError, match=r"robots \(Walker-v0: paper\).*robots \['hmlib'\]"):
         R.load_results(p, "train")
-    p = R.check_params("smoke", ["Walker-v0"], ["hm-d"], None, root, tmp_path / "f", robots="hmlib")
+    p = check_params("smoke", ["Walker-v0"], ["hm-d"], None, root, tmp_path / "f", robots="hmlib")
     assert len(R.load_results(p, "train")) == 4
     assert "no eval_return_stochastic" in capsys.readouterr().out     # says so where it matters
-    assert R.per_seed_curves(R.load_results(p, "train"), "stochastic").empty
-    t = R.final_returns_table(R.load_results(p, "train")).iloc[0]
+    assert T.per_seed_curves(R.load_results(p, "train"), "stochastic").empty
+    t = T.final_returns_table(R.load_results(p, "train")).iloc[0]
     assert np.isfinite(t["ours_final"]) and np.isnan(t["ours_stoch_final"])
 
 
@@ -140,14 +143,14 @@ def test_robot_sets_are_never_averaged_together(tmp_path):
     b = _rows(ret=lambda it, b: 5.0, robots="hmlib").assign(eval_return_stochastic=6.0)
     df = R.validate_results(pd.concat([a, b], ignore_index=True), "train")
     assert len(df) == 8                                      # same (profile, iteration, body): both kept
-    s = R.aggregate(df)
+    s = T.aggregate(df)
     assert sorted(s.groupby("robots")["mean"].first().items()) == [("hmlib", 5.0), ("paper", 1.0)]
-    assert sorted(R.aggregate(df, "stochastic").groupby("robots")["mean"].first().tolist()) == [2.0, 6.0]
-    t = R.final_returns_table(df).set_index("robots")
+    assert sorted(T.aggregate(df, "stochastic").groupby("robots")["mean"].first().tolist()) == [2.0, 6.0]
+    t = T.final_returns_table(df).set_index("robots")
     assert t.loc["paper", "ours_final"] == 1.0 and t.loc["hmlib", "ours_stoch_final"] == 6.0
     root = tmp_path / "res"
     _write(root, df)
-    p = R.check_params("smoke", ["Walker-v0"], ["hm-d"], None, root, tmp_path / "f")  # default: paper
+    p = check_params("smoke", ["Walker-v0"], ["hm-d"], None, root, tmp_path / "f")  # default: paper
     assert set(R.load_results(p, "train")["robots"]) == {"paper"}
     fig = F.plot_curves(s, None, ["Walker-v0"], ["hm-d"])
     labels = [t.get_text() for t in fig.legends[0].get_texts()]
@@ -198,21 +201,21 @@ def test_paper_curves():
 
 def test_aggregation_over_bodies_then_seeds():
     df = pd.concat([_rows(seed=0, ret=lambda it, b: it + b), _rows(seed=1, ret=lambda it, b: it + b + 2)])
-    curves = R.per_seed_curves(df)
+    curves = T.per_seed_curves(df)
     # bodies 0, 1: seed 0 at iteration 1 -> (1 + 2) / 2 = 1.5; seed 1 -> 3.5
     got = curves.set_index(["seed", "iteration"])["mean_return"]
     assert got[(0, 1)] == pytest.approx(1.5) and got[(1, 1)] == pytest.approx(3.5)
-    s = R.seed_summary(curves).set_index("iteration")
+    s = T.seed_summary(curves).set_index("iteration")
     assert s.loc[1, "mean"] == pytest.approx(2.5) and s.loc[1, "std"] == pytest.approx(np.std([1.5, 3.5], ddof=1))
     assert s.loc[1, "n_seeds"] == 2 and s.loc[1, "min"] == pytest.approx(1.5)
-    one = R.seed_summary(R.per_seed_curves(_rows()))
+    one = T.seed_summary(T.per_seed_curves(_rows()))
     assert (one["std"] == 0).all()
 
 
 def test_a_change_of_seed_set_breaks_the_curve():
     # seeds 0 and 1 to iteration 1, seed 0 alone at 2 and 3: the mean at 2 is not the same seed mean
     df = pd.concat([_rows(seed=0, iters=(0, 1, 2, 3)), _rows(seed=1, iters=(0, 1), ret=lambda it, b: it + b + 4)])
-    s = R.aggregate(df).sort_values("iteration")
+    s = T.aggregate(df).sort_values("iteration")
     assert s["seed_set"].tolist() == ["0,1", "0,1", "0", "0"]
     assert F._seed_set_segments(s) == [(0, 2), (2, 4)]
     assert F._seed_set_segments(s.drop(columns="seed_set")) == [(0, 4)]
@@ -221,14 +224,14 @@ def test_a_change_of_seed_set_breaks_the_curve():
     assert {"seeds 0,1", "seed 0"} <= {t.get_text() for t in ax.texts}   # every segment names its seeds
     labels = [t.get_text() for t in fig.legends[0].get_texts()]
     assert labels.count("HM-D") == 1 and "seed set changes" in labels
-    one = F.plot_curves(R.aggregate(_rows(iters=(0, 1, 2))), None, ["Walker-v0"], ["hm-d"])
+    one = F.plot_curves(T.aggregate(_rows(iters=(0, 1, 2))), None, ["Walker-v0"], ["hm-d"])
     assert "seed set changes" not in [t.get_text() for t in one.legends[0].get_texts()]
 
 
 def test_curves_label_the_y_axis_once_per_figure_when_panels_wrap():
     import hmlib
 
-    s = R.aggregate(_rows())
+    s = T.aggregate(_rows())
     tasks = list(hmlib.TASKS)                       # 5 panels: two rows
     fig = F.plot_curves(s, None, tasks, ["hm-d"], ylabel="the y label")
     assert fig.get_supylabel() == "the y label"
@@ -240,7 +243,7 @@ def test_curves_label_the_y_axis_once_per_figure_when_panels_wrap():
 def test_final_returns_table_ours_vs_paper():
     # seed 1 stops at iteration 1: the final iteration every seed reached is 1
     df = pd.concat([_rows(seed=0, iters=(0, 1, 2)), _rows(seed=1, iters=(0, 1), ret=lambda it, b: it + b + 1)])
-    t = R.final_returns_table(df)
+    t = T.final_returns_table(df)
     assert len(t) == 1
     row = t.iloc[0]
     assert row["iteration"] == 1 and row["seeds"] == 2
@@ -253,21 +256,21 @@ def test_final_returns_table_ours_vs_paper():
     pc = R.load_paper_curves("train")
     w = pc[(pc.task == "Walker-v0") & (pc.method == "hm-d")]
     assert row["paper_at_iteration"] == pytest.approx(np.interp(1, w.iteration, w.mean_return))
-    both = R.final_returns_table(df.assign(eval_return_stochastic=df["eval_return"] + 10)).iloc[0]
+    both = T.final_returns_table(df.assign(eval_return_stochastic=df["eval_return"] + 10)).iloc[0]
     assert both["ours_stoch_final"] == pytest.approx(row["ours_final"] + 10)
 
 
 def test_at_iterations_table_per_seed_reached_and_paper_interpolated():
     df = pd.concat([_rows(seed=0, iters=(0, 50, 100)), _rows(seed=1, iters=(0, 50), ret=lambda it, b: it + b + 1)])
     df = df.assign(eval_return_stochastic=df["eval_return"] / 2)
-    t = R.at_iterations_table(df, (50, 70, 100)).set_index("iteration")
+    t = T.at_iterations_table(df, (50, 70, 100)).set_index("iteration")
     assert list(t.index) == [50, 100]                      # 70: no evaluation there, no row
     assert t.loc[50, "seeds"] == 2 and t.loc[100, "seeds"] == 1
     assert t.loc[50, "ours"] == pytest.approx((50.5 + 51.5) / 2) and t.loc[100, "ours_std"] == 0.0
     assert t.loc[50, "ours_stoch"] == pytest.approx(51.0 / 2)
     assert t.loc[50, "paper"] == pytest.approx(6.01, abs=0.01)   # the paper's Walker-v0 HM-D curve at 50
     assert t.loc[50, "stoch_vs_paper"] == pytest.approx(t.loc[50, "ours_stoch"] / t.loc[50, "paper"])
-    assert R.at_iterations_table(df, (500,)).empty
+    assert T.at_iterations_table(df, (500,)).empty
 
 
 def test_zero_shot_table_beside_the_training_return_of_the_same_seeds():
@@ -277,35 +280,35 @@ def test_zero_shot_table_beside_the_training_return_of_the_same_seeds():
     train = pd.concat([_rows(seed=0, iters=(0, 50, 100), ret=lambda it, b: 2 * it + b),
                        _rows(seed=1, iters=(0, 50)), _rows(seed=2, iters=(0, 50), ret=lambda it, b: 1000.0)])
     train = train.assign(eval_return_stochastic=train["eval_return"] / 2)
-    t = R.zero_shot_table(zs, train, (50, 100)).set_index("iteration")
+    t = T.zero_shot_table(zs, train, (50, 100)).set_index("iteration")
     assert list(t.index) == [50, 100] and t.loc[50, "seeds"] == 2 and t.loc[100, "seeds"] == 1
     assert t.loc[50, "zero_shot"] == pytest.approx((50.5 + 52.5) / 2)
     assert t.loc[50, "zero_shot_std"] == pytest.approx(np.std([50.5, 52.5], ddof=1))
     assert t.loc[50, "zero_shot_stoch"] == pytest.approx(51.5 / 4)
     assert t.loc[50, "train"] == pytest.approx((100.5 + 50.5) / 2)     # seeds 0 and 1 only: seed 2 has no zero-shot
     assert t.loc[100, "stoch_vs_train"] == pytest.approx((100.5 / 4) / (200.5 / 2))
-    every = R.zero_shot_table(zs, None, None)
+    every = T.zero_shot_table(zs, None, None)
     assert sorted(set(every["iteration"])) == [0, 50, 100] and every["train"].isna().all()
-    assert R.zero_shot_table(zs.iloc[:0], train).empty
+    assert T.zero_shot_table(zs.iloc[:0], train).empty
 
 
 def test_transfer_table_zero_shot_is_iteration_zero():
     df = pd.concat([_rows(kind="transfer", method="hm-n", seed=s, iters=(0, 2), ret=lambda it, b: it + b + s)
                     for s in (0, 1)])
-    t = R.transfer_table(df).iloc[0]
+    t = T.transfer_table(df).iloc[0]
     assert t["ours_zero_shot"] == pytest.approx(1.0)  # mean of 0.5 and 1.5
     assert t["ours_finetuned"] == pytest.approx(3.0) and t["iteration"] == 2
     assert t["paper_zero_shot"] == pytest.approx(4.40) and t["paper_finetuned"] == pytest.approx(10.00)
-    s = R.transfer_table(df.assign(eval_return_stochastic=df["eval_return"] - 1)).iloc[0]
+    s = T.transfer_table(df.assign(eval_return_stochastic=df["eval_return"] - 1)).iloc[0]
     assert s["ours_stoch_zero_shot"] == pytest.approx(0.0) and s["ours_stoch_finetuned"] == pytest.approx(2.0)
-    empty = R.transfer_table(df.iloc[:0])  # no fine-tuning yet (notebook 02 then shows the zero-shot curve)
-    assert empty.empty and tuple(empty.columns) == R.TRANSFER_TABLE_COLUMNS == tuple(R.transfer_table(df).columns)
+    empty = T.transfer_table(df.iloc[:0])  # no fine-tuning yet (notebook 02 then shows the zero-shot curve)
+    assert empty.empty and tuple(empty.columns) == T.TRANSFER_TABLE_COLUMNS == tuple(T.transfer_table(df).columns)
 
 
 def test_tables_are_saved(tmp_path, params):
-    t = R.final_returns_table(R.load_results(params, "train"))
+    t = T.final_returns_table(R.load_results(params, "train"))
     assert list(t["task"].unique()) == ["Walker-v0", "Pusher-v0"]  # paper order
-    paths = R.save_table(t, tmp_path, "tab")
+    paths = T.save_table(t, tmp_path, "tab")
     assert pd.read_csv(paths[0]).shape == t.shape
     md = paths[1].read_text().splitlines()
     assert md[0].startswith("| task | method |") and len(md) == len(t) + 2
@@ -314,36 +317,36 @@ def test_tables_are_saved(tmp_path, params):
 # ----------------------------------------------------------------------------- stable rank
 
 def test_stable_rank_known_values():
-    assert R.stable_rank(np.eye(25)) == pytest.approx(25.0)
-    assert R.stable_rank(np.ones((25, 25)) / 25) == pytest.approx(1.0)
-    assert R.stable_rank(np.diag([2.0, 1.0])) == pytest.approx(1.25)
-    assert R.stable_rank(np.zeros((3, 3))) == 0.0
+    assert A.stable_rank(np.eye(25)) == pytest.approx(25.0)
+    assert A.stable_rank(np.ones((25, 25)) / 25) == pytest.approx(1.0)
+    assert A.stable_rank(np.diag([2.0, 1.0])) == pytest.approx(1.25)
+    assert A.stable_rank(np.zeros((3, 3))) == 0.0
     rng = np.random.default_rng(0)
     a = rng.random((4, 25, 25))
     s = np.linalg.svd(a, compute_uv=False)
-    np.testing.assert_allclose(R.stable_rank(a), (s ** 2).sum(-1) / s[:, 0] ** 2)
-    np.testing.assert_allclose(R.stable_rank(a), np.linalg.norm(a, "fro", axis=(1, 2)) ** 2
+    np.testing.assert_allclose(A.stable_rank(a), (s ** 2).sum(-1) / s[:, 0] ** 2)
+    np.testing.assert_allclose(A.stable_rank(a), np.linalg.norm(a, "fro", axis=(1, 2)) ** 2
                                / np.linalg.norm(a, 2, axis=(1, 2)) ** 2)
     with pytest.raises(ValueError):
-        R.stable_rank(np.ones(3))
+        A.stable_rank(np.ones(3))
 
 
 def test_load_attention_fixture():
-    r = R.load_attention(FIX, "Pusher-v0", "hm-d", 0)
+    r = A.load_attention(FIX, "Pusher-v0", "hm-d", 0)
     assert r.attention.shape == (60, 25, 25) and r.body.shape == (5, 5) and r.robot_pos.shape[:2] == (60, 2)
-    sr = R.stable_rank(r.attention)
+    sr = A.stable_rank(r.attention)
     assert sr[r.peak_step] == pytest.approx(sr.max(), rel=1e-4) and sr[r.valley_step] == pytest.approx(sr.min(), rel=1e-4)
     layer2 = r.table[r.table.layer == 2].sort_values("step")["stable_rank"].to_numpy()
     np.testing.assert_allclose(layer2, sr, rtol=1e-4)  # npz stores float32
     assert r.train_iteration is None and r.label("Pusher-v0", "hm-d", 0) == "Pusher-v0, HM-D, seed 0"  # older files
     with pytest.raises(ValueError, match="no attention results"):
-        R.load_attention(FIX, "Pusher-v0", "hm-n", 0)
+        A.load_attention(FIX, "Pusher-v0", "hm-n", 0)
 
 
 # ----------------------------------------------------------------------------- figures
 
 def test_figures_written_as_png_and_svg(tmp_path, params):
-    summary = R.aggregate(R.load_results(params, "train"))
+    summary = T.aggregate(R.load_results(params, "train"))
     fig = F.plot_curves(summary, R.load_paper_curves("train"), params.tasks, params.methods)
     paths = F.save_figure(fig, tmp_path, "curves")
     assert [p.suffix for p in paths] == [".png", ".svg"] and all(p.stat().st_size > 1000 for p in paths)
@@ -358,7 +361,7 @@ def test_figures_written_as_png_and_svg(tmp_path, params):
 
 
 def test_paper_curves_rescaled_to_our_run(params):
-    summary = R.aggregate(R.load_results(params, "train"))
+    summary = T.aggregate(R.load_results(params, "train"))
     fig = F.plot_curves(summary, R.load_paper_curves("train"), ["Walker-v0"], ["hm-d"], paper_x="scaled")
     xs = [line.get_xdata() for line in fig.axes[0].get_lines()]
     assert max(xs[1]) == pytest.approx(4.0)  # paper 0..1000 stretched over our 0..4
@@ -368,7 +371,7 @@ def test_paper_curves_rescaled_to_our_run(params):
 
 
 def test_attention_figures(tmp_path):
-    r = R.load_attention(FIX, "Pusher-v0", "hm-d", 0)
+    r = A.load_attention(FIX, "Pusher-v0", "hm-d", 0)
     for name, fig in (("a", F.plot_attention_figure(r)), ("b", F.plot_stable_rank(r)), ("c", F.plot_attention_pair(r))):
         assert all(p.is_file() for p in F.save_figure(fig, tmp_path, name))
     paths = F.attention_gif(r, tmp_path / "roll.gif", every=10, mp4=False)
@@ -378,7 +381,7 @@ def test_attention_figures(tmp_path):
 
 
 def test_zero_shot_and_bodies_plots(tmp_path, params):
-    t = R.transfer_table(R.load_results(params, "transfer"))
+    t = T.transfer_table(R.load_results(params, "transfer"))
     F.save_figure(F.plot_zero_shot(t, params.tasks, params.methods), tmp_path, "zs")
     body = np.array([[1, 2, 3, 4, 0]] * 5)
     fig = F.plot_bodies([body] * 7, ncols=5, titles=[str(i) for i in range(7)])
@@ -392,38 +395,38 @@ def test_task_frames_draw_every_task(tmp_path):
 
 
 def test_experiment_command_and_run_false(params, capsys):
-    cmd = R.experiment_command("transfer", params)
+    cmd = experiment_command("transfer", params)
     assert cmd[1:5] == ["-m", "hmlib", "sweep", "--profile"]
     i = cmd.index("--stages")
     assert cmd[i + 1: i + 4] == ["train", "transfer", "--tasks"] and cmd[i + 4] == "Walker-v0"
     assert "--seeds" not in cmd and cmd[cmd.index("--results-dir") + 1] == str(FIX)
-    att = R.experiment_command("attention", params)
+    att = experiment_command("attention", params)
     assert att[att.index("--tasks") + 1: att.index("--methods")] == ["Pusher-v0"]
     assert att[att.index("--methods") + 1: att.index("--results-dir")] == ["hm-d", "hm-n"]
-    walker = R.Params("smoke", ("Walker-v0",), ("hm-d",), None, FIX, params.figures_dir, True)
-    assert R.experiment_command("attention", walker) is None
-    p = R.Params("smoke", ("Walker-v0",), ("hm-d",), (0, 7), params.results_dir, params.figures_dir, False)
-    assert R.run_missing(p, "train") == [("Walker-v0", "hm-d", 7)]  # reported, nothing run
+    walker = Params("smoke", ("Walker-v0",), ("hm-d",), None, FIX, params.figures_dir, True)
+    assert experiment_command("attention", walker) is None
+    p = Params("smoke", ("Walker-v0",), ("hm-d",), (0, 7), params.results_dir, params.figures_dir, False)
+    assert run_missing(p, "train") == [("Walker-v0", "hm-d", 7)]  # reported, nothing run
     assert "1 train run(s) missing" in capsys.readouterr().out
-    zs = R.experiment_command("zeroshot", params)  # the zero-shot curve is written by training
+    zs = experiment_command("zeroshot", params)  # the zero-shot curve is written by training
     assert zs[zs.index("--stages") + 1: zs.index("--tasks")] == ["train"]
     with pytest.raises(ValueError):
-        R.experiment_command("eval", params)
+        experiment_command("eval", params)
 
 
 def test_experiment_command_parses_with_the_sweep(params):
     """The command line the notebooks build is accepted by the sweep's own parser (dry run)."""
     import subprocess
 
-    cmd = R.experiment_command("transfer", R.Params("smoke", ("Walker-v0",), ("hm-d",), (0,), params.results_dir,
-                                                    params.figures_dir, True))
+    cmd = experiment_command("transfer", Params("smoke", ("Walker-v0",), ("hm-d",), (0,), params.results_dir,
+                                                params.figures_dir, True))
     out = subprocess.run(cmd + ["--dry-run", "--checkpoint-dir", str(params.figures_dir / "ck")],
                          capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert "hmlib train --task Walker-v0 --method hm-d --seed 0 --robots paper --profile smoke" in out.stdout
     assert "hmlib transfer --task Walker-v0" in out.stdout
-    cmd = R.experiment_command("train", R.Params("smoke", ("Walker-v0",), ("hm-d",), (0,), params.results_dir,
-                                                 params.figures_dir, True, robots="hmlib"))
+    cmd = experiment_command("train", Params("smoke", ("Walker-v0",), ("hm-d",), (0,), params.results_dir,
+                                             params.figures_dir, True, robots="hmlib"))
     assert cmd[cmd.index("--robots") + 1] == "hmlib"
     out = subprocess.run(cmd + ["--dry-run", "--checkpoint-dir", str(params.figures_dir / "ck")],
                          capture_output=True, text=True)
@@ -494,7 +497,7 @@ def test_attention_without_package_positions_hides_the_package(tmp_path):
     with np.load(src / "seed0.npz") as z:
         arrays = {k: z[k] for k in z.files if k != "package_pos"}
     np.savez(dst / "seed0.npz", **arrays)
-    r = R.load_attention(tmp_path, "Pusher-v0", "hm-d", 0)
+    r = A.load_attention(tmp_path, "Pusher-v0", "hm-d", 0)
     scene, pos, hide = F.attention_positions(r)
     assert hide == ("package",) and pos.shape == (60, len(scene.pos0), 2)
     fig = F.plot_attention_figure(r)
@@ -505,14 +508,14 @@ def test_attention_without_package_positions_hides_the_package(tmp_path):
     arrays["robot_pos"] = np.zeros((60, 2, 100))
     np.savez(dst / "seed0.npz", **arrays)
     with pytest.raises(ValueError, match="holds 100 points, the body has"):
-        F.attention_positions(R.load_attention(tmp_path, "Pusher-v0", "hm-d", 0))
-    assert F.plot_attention_figure(R.load_attention(tmp_path, "Pusher-v0", "hm-d", 0)).axes
+        F.attention_positions(A.load_attention(tmp_path, "Pusher-v0", "hm-d", 0))
+    assert F.plot_attention_figure(A.load_attention(tmp_path, "Pusher-v0", "hm-d", 0)).axes
 
 
 def test_run_true_dry_run_prints_the_sweep(params, capsys):
-    p = R.Params("smoke", ("Pusher-v0",), ("hm-d",), (0,), params.results_dir, params.figures_dir, True,
-                 {"checkpoint_dir": str(params.figures_dir / "ck")})
-    R.run_missing(p, "attention", dry_run=True)
+    p = Params("smoke", ("Pusher-v0",), ("hm-d",), (0,), params.results_dir, params.figures_dir, True,
+               {"checkpoint_dir": str(params.figures_dir / "ck")})
+    run_missing(p, "attention", dry_run=True)
     out = capsys.readouterr().out
     assert "running: python -m hmlib sweep --profile smoke --stages train attention --tasks Pusher-v0" in out
     assert f"--checkpoint-dir {params.figures_dir / 'ck'}" in out
@@ -522,25 +525,25 @@ def test_run_true_dry_run_prints_the_sweep(params, capsys):
 def test_run_true_makes_the_results_the_notebooks_plot(tmp_path):
     """run=True: the real (smoke) sweep fills an empty results_dir; the plots then read it."""
     pytest.importorskip("hmlib.robots")
-    p = R.check_params("smoke", ["Pusher-v0"], ["hm-d"], [0], tmp_path / "res", tmp_path / "fig", True,
-                       checkpoint_dir=str(tmp_path / "ck"))
-    assert R.run_missing(p, "transfer") == [("Pusher-v0", "hm-d", 0)]
-    assert R.run_missing(p, "attention") == [("Pusher-v0", "hm-d", 0)]
+    p = check_params("smoke", ["Pusher-v0"], ["hm-d"], [0], tmp_path / "res", tmp_path / "fig", True,
+                     checkpoint_dir=str(tmp_path / "ck"))
+    assert run_missing(p, "transfer") == [("Pusher-v0", "hm-d", 0)]
+    assert run_missing(p, "attention") == [("Pusher-v0", "hm-d", 0)]
     assert R.missing_runs(p, "train") == [] and R.missing_runs(p, "transfer") == []
-    t = R.final_returns_table(R.load_results(p, "train"))
+    t = T.final_returns_table(R.load_results(p, "train"))
     assert len(t) == 1 and np.isfinite(t["ours_final"]).all()
-    z = R.transfer_table(R.load_results(p, "transfer"))
+    z = T.transfer_table(R.load_results(p, "transfer"))
     assert np.isfinite(z["ours_zero_shot"]).all()
-    r = R.load_attention(p.results_dir, "Pusher-v0", "hm-d", 0)
+    r = A.load_attention(p.results_dir, "Pusher-v0", "hm-d", 0)
     F.save_figure(F.plot_attention_figure(r), p.figures_dir, "fig5")
-    assert R.run_missing(p, "train") == []  # second call: nothing missing, the sweep skips it
+    assert run_missing(p, "train") == []  # second call: nothing missing, the sweep skips it
 
 
 def test_paper_through_stops_at_the_first_point_past_our_last_iteration():
     p = pd.DataFrame({"iteration": [0, 50, 100, 150], "mean_return": [0.0, 1.0, 2.0, 3.0]})
-    assert list(R.paper_through(p, 70)["iteration"]) == [0, 50, 100]
-    assert list(R.paper_through(p, 50)["iteration"]) == [0, 50]
-    assert list(R.paper_through(p, 400)["iteration"]) == [0, 50, 100, 150]   # none that far: all
+    assert list(T.paper_through(p, 70)["iteration"]) == [0, 50, 100]
+    assert list(T.paper_through(p, 50)["iteration"]) == [0, 50]
+    assert list(T.paper_through(p, 400)["iteration"]) == [0, 50, 100, 150]   # none that far: all
 
 
 def test_zero_shot_per_body_takes_each_runs_last_iteration_and_the_bodies_sizes(tmp_path):
@@ -549,7 +552,7 @@ def test_zero_shot_per_body_takes_each_runs_last_iteration_and_the_bodies_sizes(
     a = _rows("Walker-v0", "hm-d", 0, iters=(0, 10), bodies=3, ret=lambda it, b: it + b)
     b = _rows("Walker-v0", "hm-d", 1, iters=(0, 10, 20), bodies=3, ret=lambda it, b: -it - b)
     zs = pd.concat([a, b], ignore_index=True).assign(phase="zeroshot", split="unseen", robots="paper")
-    out = R.zero_shot_per_body(zs, "deterministic")
+    out = T.zero_shot_per_body(zs, "deterministic")
     assert list(out.groupby("seed")["iteration"].unique().map(list)) == [[10], [20]]
     assert len(out) == 6 and out[out["seed"] == 1]["return"].tolist() == [-20.0, -21.0, -22.0]
     bodies = load_robot_set("Walker-v0", robots="paper").unseen
@@ -557,9 +560,9 @@ def test_zero_shot_per_body_takes_each_runs_last_iteration_and_the_bodies_sizes(
     row = out.iloc[0]
     assert row["voxels"] == int((first != 0).sum()) and row["actuators"] == int(np.isin(first, (3, 4)).sum())
     assert row["grid"].split()[0] == "".join(str(int(v)) for v in first[0])
-    assert R.zero_shot_per_body(zs.iloc[0:0], "stochastic").empty
+    assert T.zero_shot_per_body(zs.iloc[0:0], "stochastic").empty
     with pytest.raises(ValueError, match="unknown metric"):
-        R.zero_shot_per_body(zs, "median")
+        T.zero_shot_per_body(zs, "median")
     fig = F.plot_zero_shot_per_body(out, ["Walker-v0", "Pusher-v0"], ["hm-d"])     # a task without rows says so
     texts = [t.get_text() for ax in fig.axes for t in ax.texts]
     assert "Pusher-v0: no zero-shot rows" in texts
@@ -574,7 +577,7 @@ def test_pace_sentences_compare_the_last_iteration_with_the_paper():
                            paper=-0.2),
                       dict(task="Pusher-v0", method="metamorph", robots="paper", iteration=50, seeds=1,
                            ours_stoch=0.4, paper=1.6)])
-    walker, carrier, pusher = R.pace_sentences(t)
+    walker, carrier, pusher = T.pace_sentences(t)
     assert walker.startswith("Walker-v0 HM-D (paper robots, 1 seed) at iteration 50: 5.40 against the paper's 6.00")
     assert "(90%): like the paper or faster." in walker
     assert "no ratio" in carrier and "%" not in carrier
@@ -584,7 +587,7 @@ def test_pace_sentences_compare_the_last_iteration_with_the_paper():
 def test_a_method_gets_one_legend_entry_across_panels_and_robot_sets():
     walker = _rows("Walker-v0", "hm-d", 0, iters=(0, 1, 2))                       # a line (paper robots)
     upstep = _rows("UpStepper-v0", "hm-d", 0, iters=(0,), robots="hmlib")        # one point (generated robots)
-    fig = F.plot_curves(R.aggregate(pd.concat([walker, upstep], ignore_index=True)), None,
+    fig = F.plot_curves(T.aggregate(pd.concat([walker, upstep], ignore_index=True)), None,
                         ["Walker-v0", "UpStepper-v0"], ["hm-d"])
     labels = [t.get_text() for t in fig.legends[0].get_texts()]
     assert labels.count("HM-D") == 1

@@ -5,17 +5,18 @@ from pathlib import Path
 
 import pytest
 
-from hmlib import results as R
+from hmlib import results as R, tables as T
+from hmlib.params import check_params
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _default_tables(tmp_path) -> dict:
-    P = R.check_params("cpu", None, None, None, ROOT / "results", tmp_path / "fig")
+    P = check_params("cpu", None, None, None, ROOT / "results", tmp_path / "fig")
     rows = {kind: R.read_results(P.results_dir, kind, P.tasks, P.methods, P.seeds, P.profile, P.robots)
             for kind in ("train", "transfer", "zeroshot")}
-    return {**R.training_tables(rows["train"]),
-            **R.transfer_tables(rows["transfer"], rows["zeroshot"], rows["train"], P.metric)}
+    return {**T.training_tables(rows["train"]),
+            **T.transfer_tables(rows["transfer"], rows["zeroshot"], rows["train"], P.metric)}
 
 
 def test_the_committed_tables_are_what_the_committed_results_give(tmp_path):
@@ -24,7 +25,7 @@ def test_the_committed_tables_are_what_the_committed_results_give(tmp_path):
     stale = []
     for name, table in tables.items():
         md, csv = ROOT / "figures" / f"{name}.md", ROOT / "figures" / f"{name}.csv"
-        if not md.is_file() or md.read_text() != R.to_markdown(table) + "\n" \
+        if not md.is_file() or md.read_text() != T.to_markdown(table) + "\n" \
                 or not csv.is_file() or csv.read_text() != table.to_csv(index=False):
             stale.append(name)
     assert not stale, f"figures/{{{', '.join(stale)}}} differ from results/: run `make figures`"
@@ -32,7 +33,7 @@ def test_the_committed_tables_are_what_the_committed_results_give(tmp_path):
 
 @pytest.mark.parametrize("kind", ["train", "transfer"])
 def test_the_tables_functions_take_empty_results(kind, tmp_path):
-    P = R.check_params("cpu", None, None, None, tmp_path, tmp_path / "fig", run=True)
+    P = check_params("cpu", None, None, None, tmp_path, tmp_path / "fig", run=True)
     empty = R.read_results(P.results_dir, kind, P.tasks, P.methods, None, P.profile, P.robots)
-    out = R.training_tables(empty) if kind == "train" else R.transfer_tables(empty, empty, empty)
+    out = T.training_tables(empty) if kind == "train" else T.transfer_tables(empty, empty, empty)
     assert all(t.empty for t in out.values())

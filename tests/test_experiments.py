@@ -1,5 +1,6 @@
 """Runners end to end on the real simulator and models: files, columns, resume, refusals, learning."""
 import csv
+import dataclasses
 import os
 import shutil
 import signal
@@ -12,9 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from hmlib import experiments as ex
-from hmlib import storage
-from hmlib import results as R
+from hmlib import attention_results as A, experiments as ex, storage
+from hmlib.experiments.common import close_envs
 from hmlib.config import get_profile
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -76,11 +76,11 @@ def test_transfer_without_training_is_refused(tmp_path):
 
 
 def test_stable_rank():
-    assert ex.stable_rank(np.eye(4)) == pytest.approx(4.0)
-    assert ex.stable_rank(np.outer([1, 2, 3], [1, 0, 1])) == pytest.approx(1.0)
-    assert ex.stable_rank(np.zeros((3, 3))) == 0.0
+    assert A.stable_rank(np.eye(4)) == pytest.approx(4.0)
+    assert A.stable_rank(np.outer([1, 2, 3], [1, 0, 1])) == pytest.approx(1.0)
+    assert A.stable_rank(np.zeros((3, 3))) == 0.0
     a = np.diag([2.0, 1.0])
-    assert ex.stable_rank(a) == pytest.approx((4 + 1) / 4)
+    assert A.stable_rank(a) == pytest.approx((4 + 1) / 4)
 
 
 def test_catcher_evaluation_offsets_fixed_per_episode_index():
@@ -116,7 +116,7 @@ def test_smoke_train_rows(smoke_run):
     tmp, train_csv, _, _ = smoke_run
     assert train_csv == tmp / "results" / "train" / "Pusher-v0" / "hm-d" / "seed0.csv"
     rows = _rows(train_csv)
-    assert tuple(rows[0].keys()) == ex.RESULT_COLUMNS
+    assert tuple(rows[0].keys()) == storage.RESULT_COLUMNS
     evals = list(range(0, SMOKE.iterations + 1, SMOKE.eval_interval))
     assert len(rows) == len(evals) * SMOKE.n_train_bodies
     assert sorted({int(r["iteration"]) for r in rows}) == evals
@@ -132,9 +132,9 @@ def test_smoke_train_rows(smoke_run):
     det = np.array([float(r["eval_return"]) for r in rows])
     assert np.isfinite(stoch).all() and not np.allclose(stoch, det)  # sampled actions: another return
     ck = tmp / "ck" / "smoke" / "paper" / "Pusher-v0" / "hm-d" / "seed0"
-    assert ck == ex.checkpoint_path(tmp / "ck", "smoke", "Pusher-v0", "hm-d", 0)
+    assert ck == storage.checkpoint_path(tmp / "ck", "smoke", "Pusher-v0", "hm-d", 0)
     assert (ck / "latest.pt").exists() and (ck / "best.pt").exists()
-    state = ex.load_checkpoint(ck / "latest.pt")  # weights_only=True
+    state = storage.load_checkpoint(ck / "latest.pt")  # weights_only=True
     assert state["complete"] and state["iteration"] == SMOKE.iterations
     assert state["task"] == "Pusher-v0" and state["method"] == "hm-d" and state["profile"] == "smoke"
     assert state["robots"] == "paper"
@@ -144,9 +144,9 @@ def test_smoke_runs_log_ppo_diagnostics_per_iteration(smoke_run):
     tmp, _, _, _ = smoke_run
     for kind, phase, n in (("train", "train", SMOKE.iterations), ("transfer", "finetune", SMOKE.finetune_iterations)):
         path = tmp / "results" / "stats" / kind / "Pusher-v0" / "hm-d" / "seed0.csv"
-        assert path == ex.stats_path(tmp / "results", kind, "Pusher-v0", "hm-d", 0)
+        assert path == storage.stats_path(tmp / "results", kind, "Pusher-v0", "hm-d", 0)
         rows = _rows(path)
-        assert tuple(rows[0].keys()) == ex.STATS_COLUMNS
+        assert tuple(rows[0].keys()) == storage.STATS_COLUMNS
         assert [int(r["iteration"]) for r in rows] == list(range(1, n + 1)) and {r["phase"] for r in rows} == {phase}
         for r in rows:
             vals = [float(r[c]) for c in ("pg_loss", "v_loss", "approx_kl", "clipfrac", "grad_norm", "mean_raw_reward")]
@@ -161,7 +161,7 @@ def test_smoke_runs_log_ppo_diagnostics_per_iteration(smoke_run):
 def test_smoke_transfer_rows(smoke_run):
     _, _, transfer_csv, _ = smoke_run
     rows = _rows(transfer_csv)
-    assert tuple(rows[0].keys()) == ex.RESULT_COLUMNS
+    assert tuple(rows[0].keys()) == storage.RESULT_COLUMNS
     evals = list(range(0, SMOKE.finetune_iterations + 1, SMOKE.eval_interval))
     assert sorted({int(r["iteration"]) for r in rows}) == evals
     assert len(rows) == len(evals) * SMOKE.n_unseen_bodies
@@ -172,39 +172,81 @@ def test_smoke_transfer_rows(smoke_run):
 
 def test_zero_shot_uses_frozen_training_statistics(smoke_run):
     tmp, _, _, _ = smoke_run
-    ck = ex.checkpoint_path(tmp / "ck", "smoke", "Pusher-v0", "hm-d", 0)
-    trained = ex.load_checkpoint(ck / "latest.pt")["trainer"]["obs_norm"]
-    tuned = ex.load_checkpoint(ck / "finetune_latest.pt")["trainer"]["obs_norm"]
+    ck = storage.checkpoint_path(tmp / "ck", "smoke", "Pusher-v0", "hm-d", 0)
+    trained = storage.load_checkpoint(ck / "latest.pt")["trainer"]["obs_norm"]
+    tuned = storage.load_checkpoint(ck / "finetune_latest.pt")["trainer"]["obs_norm"]
     assert np.array_equal(trained["nodes"]["mean"].numpy(), tuned["nodes"]["mean"].numpy())
     assert trained["globals"]["count"] == tuned["globals"]["count"]
 
 
 def test_smoke_attention_outputs(smoke_run):
+    """Every layer's stable rank per step (CSV and NPZ), the chosen layer's matrices, peak and valley
+    after the start-up, from the committed policy file by default."""
     tmp, _, _, att_csv = smoke_run
     rows = _rows(att_csv)
-    assert tuple(rows[0].keys()) == ex.ATTENTION_COLUMNS
+    assert tuple(rows[0].keys()) == storage.ATTENTION_COLUMNS
     npz = np.load(att_csv.with_suffix(".npz"))
-    T = len(rows)
-    assert npz["attention"].shape == (T, 25, 25)
+    L = int(npz["n_layers"])
+    T = len(rows) // L
+    assert L >= 2 and len(rows) == T * L
+    assert sorted({int(r["layer"]) for r in rows}) == list(range(L))
+    assert npz["attention"].shape == (T, 25, 25) and npz["stable_rank_layers"].shape == (T, L)
     assert npz["body"].shape == (5, 5)
     assert npz["robot_pos"].shape[:2] == (T, 2)
     assert npz["package_pos"].shape[:2] == (T, 2)  # Pusher has a package
-    sr = np.array([float(r["stable_rank"]) for r in rows])
-    assert np.allclose(sr, npz["stable_rank"])
-    assert int(npz["peak_step"]) == int(sr.argmax()) and int(npz["valley_step"]) == int(sr.argmin())
-    assert np.all(sr >= 1.0 - 1e-9)
+    table = np.array([[float(r["stable_rank"]) for r in rows if int(r["layer"]) == k] for k in range(L)]).T
+    assert np.allclose(table, npz["stable_rank_layers"])
+    layer = int(npz["layer"])
+    assert layer == L - 1 and np.allclose(npz["stable_rank"], table[:, layer])
+    sr = table[:, layer]
+    first = int(npz["start_up"]) if T > int(npz["start_up"]) else 0
+    assert int(npz["peak_step"]) == first + int(sr[first:].argmax())
+    assert int(npz["valley_step"]) == first + int(sr[first:].argmin())
+    assert np.all(table >= 1.0 - 1e-9)
     a = npz["attention"][0].astype(np.float64)
-    assert float(rows[0]["stable_rank"]) == pytest.approx(ex.stable_rank(a), rel=1e-4)
-    # how far the run had trained (every row, the npz) and which checkpoint was analysed (the npz)
-    ck = ex.checkpoint_path(tmp / "ck", "smoke", "Pusher-v0", "hm-d", 0)
-    analysed = torch.load(ck / f"{npz['source']}.pt", weights_only=True)
+    assert sr[0] == pytest.approx(A.stable_rank(a), rel=1e-4)
+    # the committed policy of the finished training; how far the run had trained (every row, the npz)
+    assert str(npz["source"]) == "policy"
     assert {int(r["train_iteration"]) for r in rows} == {int(npz["train_iteration"])} == {SMOKE.iterations}
-    assert int(npz["checkpoint_iteration"]) == int(analysed["iteration"])
-    run = R.load_attention(tmp / "results", "Pusher-v0", "hm-d", 0)
-    label = run.label("Pusher-v0", "hm-d", 0)
-    assert label.startswith(f"Pusher-v0, HM-D, seed 0, trained {SMOKE.iterations} iterations")
-    assert (f"(best checkpoint: iteration {int(analysed['iteration'])})" in label) == \
-        (int(analysed["iteration"]) != SMOKE.iterations)
+    assert int(npz["checkpoint_iteration"]) == SMOKE.iterations
+    run = A.load_attention(tmp / "results", "Pusher-v0", "hm-d", 0)
+    assert run.label("Pusher-v0", "hm-d", 0).startswith(f"Pusher-v0, HM-D, seed 0, trained {SMOKE.iterations} iterations")
+
+
+def test_smoke_chain_rows_are_those_recorded(smoke_run, tmp_path):
+    """The runners give byte-identical rows (time columns aside) to those recorded for this CPU kind
+    by tests/_smoke_rows.py: train, zero-shot, transfer, diagnostics, attention of the best checkpoint."""
+    import _smoke_rows as SR
+
+    tmp, _, _, _ = smoke_run
+    if SR.read_expected("train") is None:
+        pytest.skip(f"no rows recorded for this CPU kind in {SR.expected_dir()} (python tests/_smoke_rows.py)")
+    SR.attention_of_best(tmp_path, tmp / "ck")
+    for name in SR.FILES:
+        got = SR.comparable_rows(tmp_path if name == "attention" else tmp / "results", name)
+        want = SR.read_expected(name)
+        assert len(got) == len(want), name
+        for g, w in zip(got, want):
+            assert g == w, f"{name}: {g} != {w}"
+
+
+def test_attention_of_a_checkpoint_and_its_refusals(smoke_run, tmp_path):
+    """--source best analyses the best checkpoint (its iteration named); the peak and valley search
+    honours start_up; a missing policy file, a critic from an actor-only file, a bad layer are refused."""
+    tmp, _, _, _ = smoke_run
+    kw = dict(profile="smoke", results_dir=tmp_path / "results", checkpoint_dir=tmp / "ck", threads=1, max_steps=12)
+    with pytest.raises(ValueError, match="no policy file"):
+        ex.attention("Pusher-v0", "hm-d", 0, **kw)                   # this results dir has no policy
+    csv_path = ex.attention("Pusher-v0", "hm-d", 0, source="best", start_up=5, layer=0, **kw)
+    npz = np.load(csv_path.with_suffix(".npz"))
+    analysed = torch.load(storage.checkpoint_path(tmp / "ck", "smoke", "Pusher-v0", "hm-d", 0) / "best.pt",
+                          weights_only=True)
+    assert int(npz["checkpoint_iteration"]) == int(analysed["iteration"]) and int(npz["layer"]) == 0
+    assert 5 <= int(npz["peak_step"]) < 12 and 5 <= int(npz["valley_step"]) < 12
+    with pytest.raises(ValueError, match="layer must be in"):
+        ex.attention("Pusher-v0", "hm-d", 0, source="best", layer=7, **kw)
+    with pytest.raises(ValueError, match="source must be one of"):
+        ex.attention("Pusher-v0", "hm-d", 0, source="final", **kw)
 
 
 def test_complete_run_is_skipped_and_mismatch_refused(smoke_run, tmp_path):
@@ -218,8 +260,8 @@ def test_complete_run_is_skipped_and_mismatch_refused(smoke_run, tmp_path):
     with pytest.raises(ValueError, match="does not belong to this run.*iterations"):
         ex.train("Pusher-v0", "hm-d", 0, resume=True, iterations=SMOKE.iterations + 2, **kw)
     # a checkpoint of another method placed where hm-n's would be
-    src = ex.checkpoint_path(tmp / "ck", "smoke", "Pusher-v0", "hm-d", 0)
-    dst = ex.checkpoint_path(tmp_path / "ck", "smoke", "Pusher-v0", "hm-n", 0)
+    src = storage.checkpoint_path(tmp / "ck", "smoke", "Pusher-v0", "hm-d", 0)
+    dst = storage.checkpoint_path(tmp_path / "ck", "smoke", "Pusher-v0", "hm-n", 0)
     shutil.copytree(src, dst)
     (dst / "train.json").unlink()
     with pytest.raises(ValueError, match="method: checkpoint has 'hm-d'"):
@@ -244,20 +286,20 @@ def test_complete_committed_rows_without_checkpoint_are_kept(smoke_run, tmp_path
         assert path.read_text() == transfer_before
     assert not (tmp_path / "empty-ck").exists()
     # an incomplete run without its checkpoint starts over and says so
-    rows = ex.read_rows(path := results / train_csv.relative_to(tmp / "results"))
-    storage.rewrite_rows(path, [r for r in rows if int(r["iteration"]) < SMOKE.iterations], ex.RESULT_COLUMNS)
+    rows = storage.read_rows(path := results / train_csv.relative_to(tmp / "results"))
+    storage.rewrite_rows(path, [r for r in rows if int(r["iteration"]) < SMOKE.iterations], storage.RESULT_COLUMNS)
     ex.train("Pusher-v0", "hm-d", 0, resume=True, **kw)
     assert "starts over (no checkpoint" in capsys.readouterr().out
     def no_wall(rows):
         return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
-    assert no_wall(ex.read_rows(path)) == no_wall(rows)      # the same seed rewrites the same rows
+    assert no_wall(storage.read_rows(path)) == no_wall(rows)      # the same seed rewrites the same rows
 
 def test_stochastic_evaluation_leaves_the_training_rows_and_others_rows_alone(smoke_run, tmp_path):
     """A run without the stochastic evaluation has the same deterministic rows (the evaluation never
     touches the training RNG), is written under its own profile name, and keeps the other rows."""
     tmp, train_csv, _, _ = smoke_run
     res = tmp_path / "results"
-    mine = ex.result_path(res, "train", "Pusher-v0", "hm-d", 0)
+    mine = storage.result_path(res, "train", "Pusher-v0", "hm-d", 0)
     mine.parent.mkdir(parents=True)
     shutil.copy(train_csv, mine)
     kw = dict(profile="smoke", results_dir=res, checkpoint_dir=tmp_path / "ck", threads=1, progress=False)
@@ -268,10 +310,10 @@ def test_stochastic_evaluation_leaves_the_training_rows_and_others_rows_alone(sm
     assert base == _rows(train_csv)                                 # the other run's rows kept as they were
     assert len(off) == len(base) and all(r["eval_return_stochastic"] == "" for r in off)
     assert [r["eval_return"] for r in off] == [r["eval_return"] for r in base]
-    ck = ex.checkpoint_path(tmp_path / "ck", "smoke+eval_stochastic=False", "Pusher-v0", "hm-d", 0)
+    ck = storage.checkpoint_path(tmp_path / "ck", "smoke+eval_stochastic=False", "Pusher-v0", "hm-d", 0)
     assert (ck / "latest.pt").exists()
     # a resumed run refuses a checkpoint made with other overrides (copied where it would look)
-    other = ex.checkpoint_path(tmp_path / "ck", "smoke+lr=0.001", "Pusher-v0", "hm-d", 0)
+    other = storage.checkpoint_path(tmp_path / "ck", "smoke+lr=0.001", "Pusher-v0", "hm-d", 0)
     shutil.copytree(ck, other)
     (other / "train.json").unlink()
     with pytest.raises(ValueError, match=r"profile: checkpoint has 'smoke\+eval_stochastic=False', this run wants "
@@ -285,14 +327,16 @@ def test_checkpoint_predating_a_config_field_resumes_only_at_its_default(tmp_pat
     from hmlib.config import get_profile, profile_with_overrides
 
     bodies = ex.robot_bodies("Walker-v0", "train", 2)
-    ident = ex._ident("train", "Walker-v0", "hm-d", 0, get_profile("smoke"), bodies, "paper")
-    old = {**ident, "config": {**ident["config"], "ppo": dict(ident["config"]["ppo"])}}
+    ident = ex.RunIdentity.of("train", "Walker-v0", "hm-d", 0, get_profile("smoke"), bodies, "paper")
+    old = ident.to_dict()
+    old["config"] = {**ident.config, "ppo": dict(ident.config["ppo"])}
     del old["config"]["ppo"]["target_kl"]                           # as if saved before target_kl existed
-    ex._check_identity(old, ident, tmp_path / "latest.pt")          # default (None): the same run
+    ident.check(old, tmp_path / "latest.pt")                        # default (None): the same run
     set_kl = profile_with_overrides(get_profile("smoke"), {"target_kl": 0.02})
-    want = {**ex._ident("train", "Walker-v0", "hm-d", 0, set_kl, bodies, "paper"), "profile": ident["profile"]}
+    want = dataclasses.replace(ex.RunIdentity.of("train", "Walker-v0", "hm-d", 0, set_kl, bodies, "paper"),
+                               profile=ident.profile)
     with pytest.raises(ValueError, match=r"ppo.target_kl \(checkpoint None vs 0.02\)"):
-        ex._check_identity(old, want, tmp_path / "latest.pt")
+        want.check(old, tmp_path / "latest.pt")
 
 
 def test_stochastic_evaluation_is_repeatable_and_seeded_apart():
@@ -325,13 +369,13 @@ def test_stochastic_evaluation_is_repeatable_and_seeded_apart():
     x = sampled_action(model, n, g, graph, torch.Generator().manual_seed(3))
     y = model.act(n, g, graph, generator=torch.Generator().manual_seed(3))[0]
     assert torch.allclose(x, y)
-    ex._close(ev.env)
+    close_envs(ev.env)
 
 
 def test_robot_sets_are_recorded_and_kept_apart(smoke_run, tmp_path):
     tmp, train_csv, _, _ = smoke_run
     res = tmp_path / "results"
-    mine = ex.result_path(res, "train", "Pusher-v0", "hm-d", 0)
+    mine = storage.result_path(res, "train", "Pusher-v0", "hm-d", 0)
     mine.parent.mkdir(parents=True)
     shutil.copy(train_csv, mine)
     kw = dict(profile="smoke", results_dir=res, checkpoint_dir=tmp_path / "ck", threads=1, progress=False)
@@ -340,12 +384,12 @@ def test_robot_sets_are_recorded_and_kept_apart(smoke_run, tmp_path):
     assert [r for r in rows if r["robots"] == "paper"] == _rows(train_csv)
     ours = [r for r in rows if r["robots"] == "hmlib"]
     assert len(ours) == 2 * SMOKE.n_train_bodies and {r["profile"] for r in ours} == {"smoke"}
-    ck = ex.checkpoint_path(tmp_path / "ck", "smoke", "Pusher-v0", "hm-d", 0, "hmlib")
-    assert ck.parts[-4] == "hmlib" and ex.load_checkpoint(ck / "latest.pt")["robots"] == "hmlib"
+    ck = storage.checkpoint_path(tmp_path / "ck", "smoke", "Pusher-v0", "hm-d", 0, "hmlib")
+    assert ck.parts[-4] == "hmlib" and storage.load_checkpoint(ck / "latest.pt")["robots"] == "hmlib"
     assert ex.robot_bodies("Pusher-v0", "train", 3, "hmlib")[0].tolist() != ex.robot_bodies("Pusher-v0", "train", 3)[0].tolist()
     # the paper-set checkpoint placed where the hmlib run looks: refused, naming the difference
     shutil.rmtree(ck)
-    shutil.copytree(ex.checkpoint_path(tmp / "ck", "smoke", "Pusher-v0", "hm-d", 0), ck)
+    shutil.copytree(storage.checkpoint_path(tmp / "ck", "smoke", "Pusher-v0", "hm-d", 0), ck)
     (ck / "train.json").unlink()
     with pytest.raises(ValueError, match="robots: checkpoint has 'paper', this run wants 'hmlib'"):
         ex.train("Pusher-v0", "hm-d", 0, robots="hmlib", resume=True, **kw)
@@ -361,8 +405,8 @@ def test_results_writers_wait_for_the_file_lock(tmp_path):
     row = dict(task="Walker-v0", method="hm-d", seed=0, profile="cpu", robots="paper", phase="train", iteration=0,
                env_steps=0, body=0, split="train", eval_return="0.25", eval_return_stochastic="0.75",
                precision="bf16", wall_s=1, version="x")
-    with ex.results_lock(p):
-        writer = threading.Thread(target=storage.append_rows, args=(p, [row], ex.RESULT_COLUMNS))
+    with storage.results_lock(p):
+        writer = threading.Thread(target=storage.append_rows, args=(p, [row], storage.RESULT_COLUMNS))
         writer.start()
         writer.join(timeout=0.5)
         assert writer.is_alive() and not p.exists()       # blocked on the lock, nothing written
@@ -374,15 +418,15 @@ def test_read_stats_absent_empty_and_corrupt(tmp_path):
     from hmlib.results import read_stats
 
     assert read_stats(tmp_path, "train", "Walker-v0", "hm-d", 0).empty
-    p = ex.stats_path(tmp_path, "train", "Walker-v0", "hm-d", 0)
+    p = storage.stats_path(tmp_path, "train", "Walker-v0", "hm-d", 0)
     p.parent.mkdir(parents=True)
     p.write_text("task,method\nWalker-v0,hm-d\n")
     with pytest.raises(ValueError, match="not a diagnostics file"):
         read_stats(tmp_path, "train", "Walker-v0", "hm-d", 0)
     with pytest.raises(ValueError, match="unknown results kind"):
-        ex.stats_path(tmp_path, "attention", "Walker-v0", "hm-d", 0)
+        storage.stats_path(tmp_path, "attention", "Walker-v0", "hm-d", 0)
     with pytest.raises(ValueError, match="unknown results kind 'zeroshot' for diagnostics"):
-        ex.stats_path(tmp_path, "zeroshot", "Walker-v0", "hm-d", 0)  # its rows come from training's
+        storage.stats_path(tmp_path, "zeroshot", "Walker-v0", "hm-d", 0)  # its rows come from training's
 
 
 def test_old_results_file_is_upgraded_when_a_run_appends(tmp_path):
@@ -392,9 +436,9 @@ def test_old_results_file_is_upgraded_when_a_run_appends(tmp_path):
     row = dict(task="Walker-v0", method="hm-d", seed=0, profile="cpu", robots="paper", phase="train", iteration=0,
                env_steps=0, body=0, split="train", eval_return="0.25", eval_return_stochastic="0.75",
                precision="bf16", wall_s=1, version="x")
-    storage.append_rows(p, [row], ex.RESULT_COLUMNS)
+    storage.append_rows(p, [row], storage.RESULT_COLUMNS)
     rows = _rows(p)
-    assert tuple(rows[0]) == ex.RESULT_COLUMNS and len(rows) == 2
+    assert tuple(rows[0]) == storage.RESULT_COLUMNS and len(rows) == 2
     assert (rows[0]["robots"], rows[0]["eval_return_stochastic"], rows[0]["eval_return"]) == ("hmlib", "", "0.5")
     assert (rows[0]["precision"], rows[1]["precision"]) == ("fp32", "bf16")
     storage.drop_rows_after(p, "cpu", "hmlib", -1)                  # another set's rows: untouched
@@ -415,8 +459,8 @@ def test_body_statistics_for_unseen_bodies_come_from_the_frozen_policy(tmp_path)
     out = ex.transfer("Walker-v0", "hm-d", 0, iterations=2, **kw)
     rows = _rows(out)
     assert {r["profile"] for r in rows} == {"smoke+node_stats=body"} and len(rows) == 2 * SMOKE.n_unseen_bodies
-    ck = ex.checkpoint_path(tmp_path / "ck", "smoke+node_stats=body", "Walker-v0", "hm-d", 0)
-    trained, tuned = (ex.load_checkpoint(ck / f)["trainer"] for f in ("latest.pt", "finetune_latest.pt"))
+    ck = storage.checkpoint_path(tmp_path / "ck", "smoke+node_stats=body", "Walker-v0", "hm-d", 0)
+    trained, tuned = (storage.load_checkpoint(ck / f)["trainer"] for f in ("latest.pt", "finetune_latest.pt"))
     assert len(trained["obs_norm"]["body_nodes"]) == SMOKE.n_train_bodies
     assert len(tuned["obs_norm"]["body_nodes"]) == SMOKE.n_unseen_bodies          # the unseen bodies' own
     # fine-tuning keeps updating the unseen bodies' own statistics (gathered: 1 rollout; + 2 iterations)
@@ -439,7 +483,7 @@ def test_body_statistics_for_unseen_bodies_come_from_the_frozen_policy(tmp_path)
     again = norm.for_new_bodies(2)
     gather_obs_stats(env, model, again, bodies, 8, seed=5)
     assert np.array_equal(again.body_nodes[1].mean, norm.body_nodes[1].mean)       # repeatable
-    ex._close(env)
+    close_envs(env)
 
 
 # ----------------------------------------------------------------------------- resume after SIGKILL
@@ -472,12 +516,12 @@ def test_killed_run_resumes_to_identical_rows(tmp_path):
                                                                           "amorpheus" / "seed0.csv")]
     assert len(ref) == (iters // SMOKE.eval_interval + 1) * SMOKE.n_train_bodies
     assert strip == ref
-    zs = [[{k: v for k, v in r.items() if k != "wall_s"} for r in _rows(ex.result_path(d / "results", "zeroshot",
+    zs = [[{k: v for k, v in r.items() if k != "wall_s"} for r in _rows(storage.result_path(d / "results", "zeroshot",
                                                                                     "Walker-v0", "amorpheus", 0))]
           for d in (a, b)]
     assert len(zs[1]) == (iters // SMOKE.eval_interval + 1) * SMOKE.n_unseen_bodies and zs[0] == zs[1]
     timing = ("rollout_s", "update_s")                               # the diagnostics too, but for seconds
-    stats = [ex.stats_path(d / "results", "train", "Walker-v0", "amorpheus", 0) for d in (a, b)]
+    stats = [storage.stats_path(d / "results", "train", "Walker-v0", "amorpheus", 0) for d in (a, b)]
     got, want = ([{k: v for k, v in r.items() if k not in timing} for r in _rows(p)] for p in stats)
     assert [int(r["iteration"]) for r in got] == list(range(1, iters + 1)) and got == want
 

@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import pandas as pd
 import pytest
 
-from hmlib import fidelity as FD, results as R
+from hmlib import fidelity as FD, storage
 from hmlib.cli import main
 
 
@@ -25,7 +25,7 @@ def _run_rows(profile: str, seed: int, values: dict[int, tuple[float, float]], b
 
 
 def _write(root: Path, df: pd.DataFrame) -> None:
-    p = R.result_path(root, "train", "Walker-v0", "hm-d", int(df["seed"].iloc[0]))
+    p = storage.result_path(root, "train", "Walker-v0", "hm-d", int(df["seed"].iloc[0]))
     p.parent.mkdir(parents=True, exist_ok=True)
     df.to_csv(p, index=False)
 
@@ -64,7 +64,7 @@ def test_gate(values, status):
 def test_command_writes_figure_and_table(tmp_path, capsys):
     _write(tmp_path / "res", pd.concat([_run_rows("cpu", 0, {0: (0.0, 0.1), 10: (0.4, 0.9)}),
                                         _run_rows("cpu+node_stats=kind", 0, {0: (0.0, 0.1), 10: (0.6, 1.5)})]))
-    stats = R.stats_path(tmp_path / "res", "train", "Walker-v0", "hm-d", 0)
+    stats = storage.stats_path(tmp_path / "res", "train", "Walker-v0", "hm-d", 0)
     stats.parent.mkdir(parents=True)
     pd.DataFrame([dict(task="Walker-v0", method="hm-d", seed=0, profile="cpu", robots="paper", phase="train",
                        iteration=it, env_steps=0, pg_loss=0.0, v_loss=1.0, approx_kl=0.002, clipfrac=0.1,

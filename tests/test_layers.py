@@ -7,8 +7,14 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1] / "hmlib"
 
+#: what the notebooks' side (labels, params, results, tables, launch) never imports: the simulator,
+#: the models and everything that trains (launch starts the sweep as a subprocess)
+_NO_RUNNERS: tuple[str, ...] = ("hmlib.sim", "hmlib.models", "hmlib.ppo", "hmlib.experiments", "hmlib.grid",
+                                "hmlib.sweep", "hmlib.cluster", "hmlib.cli")
+
 #: module prefix -> prefixes it must never import (the layers: sim -> env API <- ppo -> runners ->
-#: grid -> sweep / cluster -> CLI; models independent of the simulator)
+#: grid -> sweep / cluster -> CLI; models independent of the simulator; for the notebooks: labels ->
+#: params -> results -> tables -> figures, with launch beside tables)
 FORBIDDEN: dict[str, tuple[str, ...]] = {
     "hmlib.sim": ("hmlib.models", "hmlib.ppo", "hmlib.experiments", "hmlib.grid", "hmlib.sweep", "hmlib.cluster"),
     "hmlib.models": ("hmlib.sim", "hmlib.ppo", "hmlib.experiments", "hmlib.grid", "hmlib.sweep", "hmlib.cluster"),
@@ -20,6 +26,11 @@ FORBIDDEN: dict[str, tuple[str, ...]] = {
     "hmlib.experiments": ("hmlib.grid", "hmlib.sweep", "hmlib.cluster", "hmlib.cli"),
     "hmlib.grid": ("hmlib.sweep", "hmlib.cluster", "hmlib.cli"),
     "hmlib.cluster": ("hmlib.sweep", "hmlib.cli"),
+    "hmlib.labels": _NO_RUNNERS + ("hmlib.params", "hmlib.results", "hmlib.tables", "hmlib.launch", "hmlib.figures"),
+    "hmlib.params": _NO_RUNNERS + ("hmlib.results", "hmlib.tables", "hmlib.launch", "hmlib.figures"),
+    "hmlib.results": _NO_RUNNERS + ("hmlib.tables", "hmlib.launch", "hmlib.figures"),
+    "hmlib.tables": _NO_RUNNERS + ("hmlib.launch", "hmlib.figures"),
+    "hmlib.launch": _NO_RUNNERS + ("hmlib.tables", "hmlib.figures"),
 }
 
 

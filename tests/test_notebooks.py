@@ -35,9 +35,9 @@ def test_every_notebook_has_a_parameters_cell():
         assert params["run"] == "False" and params["results_dir"] == '"results"'
         if path.stem != "00_tasks_and_robots":  # the notebooks that can run experiments
             assert params["checkpoint_dir"] == '"checkpoints"'
-        # the cell after the parameters validates them through hmlib
+        # the cell after the parameters validates them through hmlib (hmlib.params.check_params)
         after = nb.cells[nb.cells.index(tagged[0]) + 1].source
-        assert "R.check_params(" in after, path.name
+        assert "check_params(" in after, path.name
         assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), f"{path.name} has outputs"
 
 
@@ -146,7 +146,7 @@ def test_command_line_helpers(capsys):
 
 
 def test_path_parameters_are_relative_to_the_project_root_inside_it(tmp_path, monkeypatch):
-    from hmlib.results import PROJECT_ROOT, resolve_path
+    from hmlib.params import PROJECT_ROOT, resolve_path
 
     monkeypatch.chdir(PROJECT_ROOT / "notebooks")
     assert N.notebook_path("../results") == "results"  # the executed notebooks name no absolute local path

@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from _policy_files import fake_checkpoint, fake_policy
+from hmlib import storage
 from hmlib import experiments as ex
 from hmlib import gallery as G
 from hmlib import policies as P
@@ -38,8 +39,8 @@ def run(tmp_path_factory):
 
 
 def _paths(tmp: Path) -> tuple[Path, Path]:
-    return (ex.policy_path(tmp / "results", "smoke", "Walker-v0", "hm-d", 0),
-            ex.policy_path(tmp / "results", "smoke", "Walker-v0", "hm-d", 0, finetune=True))
+    return (storage.policy_path(tmp / "results", "smoke", "Walker-v0", "hm-d", 0),
+            storage.policy_path(tmp / "results", "smoke", "Walker-v0", "hm-d", 0, finetune=True))
 
 
 def _rounded_model(ck: dict, method: str, global_dim: int):
@@ -91,7 +92,7 @@ def test_every_finished_run_exports_its_policy(run):
 def test_round_trip_gives_the_runs_mean_actions(run):
     """Loaded actor == the run's actor with its weights rounded to bf16 (exactly: the same float32
     weights, the same computation); against the unrounded actor within bf16's rounding."""
-    ck = ex.load_checkpoint(ex.checkpoint_path(run / "ck", "smoke", "Walker-v0", "hm-d", 0) / "latest.pt")
+    ck = storage.load_checkpoint(storage.checkpoint_path(run / "ck", "smoke", "Walker-v0", "hm-d", 0) / "latest.pt")
     pol = P.load(_paths(run)[0])
     rounded, norm = _rounded_model(ck, "hm-d", 2)
     bodies = pol.bodies("train")
@@ -164,7 +165,7 @@ def test_mismatched_newer_and_corrupt_files_are_refused(run, tmp_path):
     text.write_text("not a policy")
     with pytest.raises(ValueError, match="cannot be read as a policy file"):
         P.load(text)
-    ckpt = ex.checkpoint_path(run / "ck", "smoke", "Walker-v0", "hm-d", 0) / "latest.pt"
+    ckpt = storage.checkpoint_path(run / "ck", "smoke", "Walker-v0", "hm-d", 0) / "latest.pt"
     with pytest.raises(ValueError, match="not an hmlib policy file .a run checkpoint"):
         P.load(ckpt)
     with pytest.raises(ValueError, match="no such policy file"):
@@ -173,7 +174,7 @@ def test_mismatched_newer_and_corrupt_files_are_refused(run, tmp_path):
 
 def test_a_policy_file_carries_the_critic_and_gives_the_runs_values(run):
     """The loaded critic == the run's critic with its weights rounded to bf16 as the file stores them."""
-    ck = ex.load_checkpoint(ex.checkpoint_path(run / "ck", "smoke", "Walker-v0", "hm-d", 0) / "latest.pt")
+    ck = storage.load_checkpoint(storage.checkpoint_path(run / "ck", "smoke", "Walker-v0", "hm-d", 0) / "latest.pt")
     pol = P.load(_paths(run)[0], precision="fp32")
     assert pol.has_critic
     model = build("hm-d", 2)
@@ -193,8 +194,8 @@ def test_a_format_1_file_loads_for_evaluation_but_cannot_start_fine_tuning(run, 
     d = torch.load(_paths(run)[0], weights_only=True)
     old = {k: v for k, v in d.items() if k not in ("critic", "model_rest")}
     old["format"] = 1
-    path = ex.policy_path(tmp_path / "results", "smoke", "Walker-v0", "hm-d", 0)
-    ex.save_checkpoint(path, old)
+    path = storage.policy_path(tmp_path / "results", "smoke", "Walker-v0", "hm-d", 0)
+    storage.save_checkpoint(path, old)
     pol = P.load(path)
     assert not pol.has_critic and pol.act(*_random_obs(pol.bodies("train"), 2), pol.bodies("train")).shape == (3, 25)
     with pytest.raises(ValueError, match="holds the actor only"):
@@ -212,7 +213,7 @@ def _fresh_clone(run: Path, dest: Path) -> Path:
 
     shutil.copytree(run / "results", dest / "results")
     shutil.rmtree(dest / "results" / "transfer")
-    (ex.policy_path(dest / "results", "smoke", "Walker-v0", "hm-d", 0, finetune=True)).unlink()
+    (storage.policy_path(dest / "results", "smoke", "Walker-v0", "hm-d", 0, finetune=True)).unlink()
     return dest / "results"
 
 
@@ -225,8 +226,8 @@ def test_fine_tuning_from_the_policy_file_equals_fine_tuning_from_the_checkpoint
     out = ex.transfer("Walker-v0", "hm-d", 0, profile="smoke", results_dir=res, checkpoint_dir=tmp_path / "ck",
                       threads=1, progress=False)
     assert "starting from the policy file" in capsys.readouterr().out
-    ref = ex.result_path(run / "results", "transfer", "Walker-v0", "hm-d", 0)
-    strip = [[{k: v for k, v in r.items() if k not in ("wall_s",)} for r in ex.read_rows(p)] for p in (out, ref)]
+    ref = storage.result_path(run / "results", "transfer", "Walker-v0", "hm-d", 0)
+    strip = [[{k: v for k, v in r.items() if k not in ("wall_s",)} for r in storage.read_rows(p)] for p in (out, ref)]
     assert strip[0] and strip[0] == strip[1]
 
 
@@ -236,9 +237,9 @@ def test_the_sweep_of_a_fresh_clone_never_retrains_a_finished_run_to_fine_tune_i
     res = _fresh_clone(run, tmp_path)
     plan = grid.plan_chain("Walker-v0", "hm-d", 0, SMOKE, ["train", "transfer"], res, tmp_path / "no_ck")
     assert plan.run == ["transfer"] and plan.skipped == ["train"]
-    d = torch.load(ex.policy_path(res, "smoke", "Walker-v0", "hm-d", 0), weights_only=True)
+    d = torch.load(storage.policy_path(res, "smoke", "Walker-v0", "hm-d", 0), weights_only=True)
     old = {k: v for k, v in d.items() if k not in ("critic", "model_rest")}
-    ex.save_checkpoint(ex.policy_path(res, "smoke", "Walker-v0", "hm-d", 0), dict(old, format=1))
+    storage.save_checkpoint(storage.policy_path(res, "smoke", "Walker-v0", "hm-d", 0), dict(old, format=1))
     plan = grid.plan_chain("Walker-v0", "hm-d", 0, SMOKE, ["train", "transfer"], res, tmp_path / "no_ck")
     assert plan.run == ["train", "transfer"] and "checkpoint is needed" in plan.reason["train"]
 
@@ -253,7 +254,7 @@ def test_evaluate_refuses_another_task(run):
 
 def test_evaluate_is_the_runs_evaluation(run):
     """Deterministic: the project's Evaluator on the bf16-rounded run model, number for number."""
-    ck = ex.load_checkpoint(ex.checkpoint_path(run / "ck", "smoke", "Walker-v0", "hm-d", 0) / "latest.pt")
+    ck = storage.load_checkpoint(storage.checkpoint_path(run / "ck", "smoke", "Walker-v0", "hm-d", 0) / "latest.pt")
     pol = P.load(_paths(run)[0])
     df = P.evaluate(pol, "Walker-v0", "train", max_steps=SMOKE.eval_max_steps)
     assert list(df.columns[:6]) == ["body", "grid", "return", "return_std", "episode_length", "episodes"]
@@ -352,7 +353,7 @@ def test_cli_export_and_evaluate(run, tmp_path, capsys):
     rc = main(["export", "--task", "Walker-v0", "--method", "hm-d", "--profile", "smoke", "--source", "best",
                "--results-dir", str(res), "--checkpoint-dir", str(run / "ck")])
     assert rc == 0
-    path = ex.policy_path(res, "smoke", "Walker-v0", "hm-d", 0)
+    path = storage.policy_path(res, "smoke", "Walker-v0", "hm-d", 0)
     assert torch.load(path, weights_only=True)["exported_from"] == "best"
     rc = main(["export", "--task", "Walker-v0", "--method", "hm-n", "--profile", "smoke",
                "--results-dir", str(res), "--checkpoint-dir", str(run / "ck")])
@@ -429,7 +430,7 @@ def test_full_episode_gif_stays_small(run, tmp_path):
 def test_stochastic_evaluate_is_the_runs_stochastic_evaluation(run):
     """One stochastic evaluation: evaluate(stochastic, seed=the run's seed of that iteration) gives the
     numbers Evaluator.evaluate(stochastic=True, iteration=it) gives the runs' eval_return_stochastic."""
-    ck = ex.load_checkpoint(ex.checkpoint_path(run / "ck", "smoke", "Walker-v0", "hm-d", 0) / "latest.pt")
+    ck = storage.load_checkpoint(storage.checkpoint_path(run / "ck", "smoke", "Walker-v0", "hm-d", 0) / "latest.pt")
     pol = P.load(_paths(run)[0])
     rounded, norm = _rounded_model(ck, "hm-d", 2)
     ev = ex.run_evaluator("Walker-v0", pol.bodies("train"), SMOKE, 1, "cpu")
@@ -444,17 +445,17 @@ def test_stochastic_evaluate_is_the_runs_stochastic_evaluation(run):
 
 
 def test_policy_path_has_a_robots_level(tmp_path):
-    assert ex.policy_path(tmp_path, "quick", "Walker-v0", "hm-d", 1, True, robots="hmlib") == \
+    assert storage.policy_path(tmp_path, "quick", "Walker-v0", "hm-d", 1, True, robots="hmlib") == \
         tmp_path / "policies" / "quick" / "hmlib" / "Walker-v0" / "hm-d" / "seed1-finetune.pt"
     # default: the task's default set, resolved like the runs (paper where the task has it)
-    assert ex.policy_path(tmp_path, "cpu", "Walker-v0", "hm-d", 0).parent.parent.parent.name == "paper"
-    assert ex.policy_path(tmp_path, "cpu", "Catcher-v0", "hm-d", 0).parent.parent.parent.name == "hmlib"
+    assert storage.policy_path(tmp_path, "cpu", "Walker-v0", "hm-d", 0).parent.parent.parent.name == "paper"
+    assert storage.policy_path(tmp_path, "cpu", "Catcher-v0", "hm-d", 0).parent.parent.parent.name == "hmlib"
     with pytest.raises(ValueError, match="no paper robot set"):
-        ex.policy_path(tmp_path, "cpu", "Catcher-v0", "hm-d", 0, robots="paper")
+        storage.policy_path(tmp_path, "cpu", "Catcher-v0", "hm-d", 0, robots="paper")
 
 
 def test_gallery_and_notebook_gallery_keep_to_one_robot_set(tmp_path):
-    from hmlib import results as R
+    from hmlib.params import check_params
 
     res = tmp_path / "results"
     fake_policy(res, "Walker-v0", "hm-d", robots="paper")
@@ -464,7 +465,7 @@ def test_gallery_and_notebook_gallery_keep_to_one_robot_set(tmp_path):
     assert len(G.find_policies(res, "smoke")) == 1                    # default: Walker-v0's paper set
     gifs = G.make_gallery(res, tmp_path / "fig", "smoke", robots="hmlib", max_steps=5, quiet=True)
     assert [g.name for g in gifs] == ["Walker-v0_hm-d_seed0_smoke_hmlib.gif"]
-    params = R.check_params("smoke", ["Walker-v0"], ["hm-d"], None, res, tmp_path / "fig2", robots="hmlib")
+    params = check_params("smoke", ["Walker-v0"], ["hm-d"], None, res, tmp_path / "fig2", robots="hmlib")
     assert [g.name for g in G.for_notebook(params, finetune=False, max_steps=5)] == [gifs[0].name]
 
 
@@ -481,15 +482,15 @@ def body_run(tmp_path_factory):
 
 def test_override_profile_and_robots_export_evaluate_and_gallery(body_run, tmp_path, capsys):
     name = "smoke+node_stats=body"
-    train_p = ex.policy_path(body_run / "results", name, "Walker-v0", "hm-d", 0, robots="hmlib")
-    ft_p = ex.policy_path(body_run / "results", name, "Walker-v0", "hm-d", 0, True, robots="hmlib")
+    train_p = storage.policy_path(body_run / "results", name, "Walker-v0", "hm-d", 0, robots="hmlib")
+    ft_p = storage.policy_path(body_run / "results", name, "Walker-v0", "hm-d", 0, True, robots="hmlib")
     assert train_p == body_run / "results" / "policies" / name / "hmlib" / "Walker-v0" / "hm-d" / "seed0.pt"
     pol, ft = P.load(train_p), P.load(ft_p)
     assert (pol.profile, pol.robots, ft.robots) == (name, "hmlib", "hmlib")
     assert pol.obs_norm.node_stats == "body" and pol.obs_norm.n_bodies == SMOKE.n_train_bodies
     assert ft.obs_norm.n_bodies == SMOKE.n_unseen_bodies
     # own bodies: the run's statistics, the run's numbers (bf16 weights: close)
-    ck = ex.load_checkpoint(ex.checkpoint_path(body_run / "ck", name, "Walker-v0", "hm-d", 0, "hmlib") / "latest.pt")
+    ck = storage.load_checkpoint(storage.checkpoint_path(body_run / "ck", name, "Walker-v0", "hm-d", 0, "hmlib") / "latest.pt")
     rounded, norm = _rounded_model(ck, "hm-d", 2)
     ev = ex.run_evaluator("Walker-v0", pol.bodies("train"), SMOKE, 1, "cpu")
     want = ev.evaluate(rounded, norm).mean(axis=1)
@@ -509,7 +510,7 @@ def test_override_profile_and_robots_export_evaluate_and_gallery(body_run, tmp_p
     assert main(["export", "--task", "Walker-v0", "--method", "hm-d", "--profile", "smoke", "--set",
                  "node_stats=body", "--robots", "hmlib", "--results-dir", str(res), "--checkpoint-dir",
                  str(body_run / "ck")]) == 0
-    assert ex.policy_path(res, name, "Walker-v0", "hm-d", 0, robots="hmlib").is_file()
+    assert storage.policy_path(res, name, "Walker-v0", "hm-d", 0, robots="hmlib").is_file()
     assert main(["evaluate", "--task", "Walker-v0", "--method", "hm-d", "--profile", name, "--robots", "hmlib",
                  "--results-dir", str(res), "--max-steps", "5"]) == 0
     assert "hmlib robots" in capsys.readouterr().out

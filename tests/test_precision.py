@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from hmlib import storage
 from hmlib import models, precision
 from hmlib.config import PPOConfig, get_profile
 from hmlib.ppo import PPOTrainer, compute_gae, policy_loss, value_loss
@@ -209,8 +210,8 @@ def test_a_resumed_run_goes_on_in_the_precision_of_the_machine_and_records_it(tm
     with pytest.raises(_Killed):
         ex.train("Walker-v0", "amorpheus", 0, **kw)
     monkeypatch.setattr(PPOTrainer, "iterate", real)
-    ck_dir = ex.checkpoint_path(tmp_path / "ck", kw["profile"], "Walker-v0", "amorpheus", 0, robots="hmlib")
-    ck = ex.load_checkpoint(ck_dir / "latest.pt")
+    ck_dir = storage.checkpoint_path(tmp_path / "ck", kw["profile"], "Walker-v0", "amorpheus", 0, robots="hmlib")
+    ck = storage.load_checkpoint(ck_dir / "latest.pt")
     assert ck["precision"] == "bf16" and ck["iteration"] == 2
     assert all(v.dtype == torch.float32 for k, v in ck["trainer"]["model"].items() if v.is_floating_point())
     monkeypatch.setenv(precision.CPU_BF16_ENV, "0")  # the same work tree on a CPU without bf16 units
@@ -221,7 +222,7 @@ def test_a_resumed_run_goes_on_in_the_precision_of_the_machine_and_records_it(tm
         rows = list(csv.DictReader(f))
     by_iteration = {int(r["iteration"]): r["precision"] for r in rows}
     assert by_iteration == {0: "bf16", 2: "bf16", 4: "fp32"}
-    assert ex.load_checkpoint(ck_dir / "latest.pt")["precision"] == "fp32"
+    assert storage.load_checkpoint(ck_dir / "latest.pt")["precision"] == "fp32"
 
 
 @pytest.mark.slow
@@ -271,7 +272,7 @@ def _bf16_trained_policy(tmp_path):
     ck["precision"] = "bf16"
     prof = get_profile("smoke")
     path = tmp_path / "seed0.pt"
-    ex.save_checkpoint(path, policies.from_checkpoint(ck, ex.robot_bodies("Walker-v0", "train", prof.n_train_bodies),
+    storage.save_checkpoint(path, policies.from_checkpoint(ck, ex.robot_bodies("Walker-v0", "train", prof.n_train_bodies),
                                                       ex.robot_bodies("Walker-v0", "unseen", prof.n_unseen_bodies)))
     return path
 

@@ -6,6 +6,7 @@ import dataclasses
 
 import pytest
 
+from hmlib import storage
 from hmlib import config as C, experiments as ex
 from hmlib import relabel as RL
 from hmlib.cli import main
@@ -26,7 +27,7 @@ def smoke_train(tmp_path):
 
 def test_relabel_after_a_default_changes(smoke_train, monkeypatch, capsys):
     tmp, kw, csv_path = smoke_train
-    stats = ex.stats_path(tmp / "results", "train", "Walker-v0", "hm-d", 0)
+    stats = storage.stats_path(tmp / "results", "train", "Walker-v0", "hm-d", 0)
     n_rows = len(_profiles(csv_path))
     # the code changes smoke's observation statistics: the run's rows now mean smoke+node_stats=kind
     changed = dataclasses.replace(C.SMOKE, ppo=dataclasses.replace(C.SMOKE.ppo, node_stats="body"))
@@ -38,8 +39,8 @@ def test_relabel_after_a_default_changes(smoke_train, monkeypatch, capsys):
     assert set(_profiles(csv_path)) == {"smoke+node_stats=kind"} and len(_profiles(csv_path)) == n_rows
     assert set(_profiles(stats)) == {"smoke+node_stats=kind"}
     assert not (tmp / "ck" / "smoke").exists()
-    new_ck = ex.checkpoint_path(tmp / "ck", "smoke+node_stats=kind", "Walker-v0", "hm-d", 0)
-    state = ex.load_checkpoint(new_ck / "latest.pt")
+    new_ck = storage.checkpoint_path(tmp / "ck", "smoke+node_stats=kind", "Walker-v0", "hm-d", 0)
+    state = storage.load_checkpoint(new_ck / "latest.pt")
     assert state["profile"] == state["config"]["name"] == "smoke+node_stats=kind"
     pol = tmp / "results" / "policies" / "smoke+node_stats=kind" / "paper" / "Walker-v0" / "hm-d" / "seed0.pt"
     assert pol.is_file() and not (tmp / "results" / "policies" / "smoke").exists()

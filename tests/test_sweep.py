@@ -16,8 +16,8 @@ from hmlib import cluster, costs, grid
 from hmlib.config import get_profile
 from hmlib.costs import STAGE_STARTUP_S
 from hmlib.device import check_device
-from hmlib.experiments import RESULT_COLUMNS, checkpoint_path, result_path
-from hmlib.results import policy_path
+from hmlib.storage import RESULT_COLUMNS, checkpoint_path, result_path
+from hmlib.storage import policy_path
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = get_profile("smoke")

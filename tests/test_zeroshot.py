@@ -5,6 +5,7 @@ import csv
 import numpy as np
 import pytest
 
+from hmlib import storage
 from hmlib import experiments as ex
 from hmlib.config import get_profile
 from hmlib.results import read_results
@@ -39,15 +40,15 @@ def runs(request, tmp_path_factory):
 
 def test_zero_shot_rows_at_every_evaluation(runs):
     tmp, name, kw, on, _ = runs
-    path = ex.result_path(on["results_dir"], "zeroshot", TASK, METHOD, 0)
+    path = storage.result_path(on["results_dir"], "zeroshot", TASK, METHOD, 0)
     assert path == on["results_dir"] / "zeroshot" / TASK / METHOD / "seed0.csv"
     rows = _rows(path)
-    assert tuple(rows[0].keys()) == ex.RESULT_COLUMNS
+    assert tuple(rows[0].keys()) == storage.RESULT_COLUMNS
     assert {r["phase"] for r in rows} == {"zeroshot"} and {r["split"] for r in rows} == {"unseen"}
     assert {r["profile"] for r in rows} == {name}
     assert sorted({int(r["iteration"]) for r in rows}) == [0, ITERS]
     assert len(rows) == 2 * SMOKE.n_unseen_bodies
-    train = {(r["iteration"]): r["env_steps"] for r in _rows(ex.result_path(on["results_dir"], "train", TASK,
+    train = {(r["iteration"]): r["env_steps"] for r in _rows(storage.result_path(on["results_dir"], "train", TASK,
                                                                             METHOD, 0))}
     assert all(r["env_steps"] == train[r["iteration"]] for r in rows)  # the training's iteration and steps
     det = np.array([float(r["eval_return"]) for r in rows])
@@ -59,23 +60,23 @@ def test_zero_shot_rows_at_every_evaluation(runs):
 
 def test_zero_shot_leaves_the_training_unchanged(runs):
     _, _, _, on, off = runs
-    a, b = (_rows(ex.result_path(d["results_dir"], "train", TASK, METHOD, 0)) for d in (on, off))
+    a, b = (_rows(storage.result_path(d["results_dir"], "train", TASK, METHOD, 0)) for d in (on, off))
     assert _strip(a) == _strip(b)
-    assert not ex.result_path(off["results_dir"], "zeroshot", TASK, METHOD, 0).exists()
+    assert not storage.result_path(off["results_dir"], "zeroshot", TASK, METHOD, 0).exists()
 
 
 def test_final_zero_shot_is_the_transfers_iteration_0(runs):
     _, _, _, on, _ = runs
-    zs = [r for r in _rows(ex.result_path(on["results_dir"], "zeroshot", TASK, METHOD, 0))
+    zs = [r for r in _rows(storage.result_path(on["results_dir"], "zeroshot", TASK, METHOD, 0))
           if r["iteration"] == str(ITERS)]
-    tr = [r for r in _rows(ex.result_path(on["results_dir"], "transfer", TASK, METHOD, 0)) if r["iteration"] == "0"]
+    tr = [r for r in _rows(storage.result_path(on["results_dir"], "transfer", TASK, METHOD, 0)) if r["iteration"] == "0"]
     key = ("body", "eval_return", "eval_return_stochastic")
     assert [tuple(r[k] for k in key) for r in zs] == [tuple(r[k] for k in key) for r in tr]
 
 
 def test_zero_shot_command_on_a_checkpoint_gives_the_same_rows(runs):
     _, _, kw, on, off = runs
-    before = _rows(ex.result_path(on["results_dir"], "zeroshot", TASK, METHOD, 0))
+    before = _rows(storage.result_path(on["results_dir"], "zeroshot", TASK, METHOD, 0))
     kw = {k: v for k, v in kw.items() if k != "progress"}
     path = ex.zero_shot(TASK, METHOD, 0, **kw, **on)  # replaces the rows of the checkpoint's iteration
     assert _strip(_rows(path)) == _strip(before)
@@ -91,7 +92,7 @@ def test_zero_shot_command_refuses_a_missing_or_foreign_checkpoint(runs, tmp_pat
     kw = {k: v for k, v in kw.items() if k != "progress"}
     with pytest.raises(ValueError, match="zero-shot needs a training checkpoint"):
         ex.zero_shot(TASK, METHOD, 0, results_dir=tmp_path, checkpoint_dir=tmp_path / "none", **kw)
-    src = ex.checkpoint_path(on["checkpoint_dir"], name, TASK, METHOD, 0)
+    src = storage.checkpoint_path(on["checkpoint_dir"], name, TASK, METHOD, 0)
     shutil.copytree(src, tmp_path / "ck" / src.relative_to(on["checkpoint_dir"]).parent / "seed1")
     with pytest.raises(ValueError, match="does not belong to this run: seed"):  # seed 0's weights
         ex.zero_shot(TASK, METHOD, 1, results_dir=tmp_path / "r", checkpoint_dir=tmp_path / "ck", **kw)

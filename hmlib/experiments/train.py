@@ -1,0 +1,68 @@
+"""Training: PPO on a task's training bodies, evaluated (and zero-shot on the unseen ones) as it goes."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from hmlib.device import check_device, sim_arch
+from hmlib.experiments.common import (build_model, close_envs, make_vecenv, robot_bodies, run_evaluator, run_profile,
+                                      seed_everything, setup_threads, train_identity, zero_shot_evaluator)
+from hmlib.experiments.export import export_if_missing, export_policy
+from hmlib.experiments.identity import RunIdentity
+from hmlib.experiments.loop import Stage, complete_in_results, ppo_loop, prepare_stage
+from hmlib.robots import resolve_robots
+from hmlib.storage import checkpoint_path, load_checkpoint, read_status, result_path, stats_path
+
+
+def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_dir: str | Path = "results",
+          checkpoint_dir: str | Path = "checkpoints", resume: bool = False, overwrite: bool = False,
+          threads: int | None = None, device: str = "cpu", progress: bool = True,
+          iterations: int | None = None, robots: str | None = None, overrides: Any = None,
+          zero_shot: bool = True) -> Path:
+    """Train one (task, method, seed) run at ``profile``; returns the results CSV path.
+
+    ``zero_shot``: also evaluate the policy on the unseen bodies at every evaluation (rows to
+    ``<results>/zeroshot/``, :mod:`hmlib.zeroshot`; it does not change the training's numbers).
+
+    ``iterations`` overrides the profile's training length (it becomes part of the run's config).
+    ``robots``: "paper" | "hmlib" | None (the task's default: paper where it has one). ``overrides``:
+    PPOConfig fields (``["node_stats=body", "lr=3e-4"]`` or a dict); the profile name recorded in
+    rows and checkpoint paths then carries them (``cpu+lr=0.0003+node_stats=body``)."""
+    from hmlib.ppo import PPOTrainer
+
+    prof = run_profile(task, method, seed, profile, overrides, iterations)
+    robots = resolve_robots(task, robots)
+    arch = sim_arch(check_device(device))
+    n_threads = setup_threads(threads, prof)
+    ck = checkpoint_path(checkpoint_dir, prof.name, task, method, seed, robots)
+    stage = Stage("train", "train", "train", result_path(results_dir, "train", task, method, seed),
+                  ck / "latest.pt", ck / "best.pt", ck / "train.json", iterations=prof.iterations, seed_code=1,
+                  stats_path=stats_path(results_dir, "train", task, method, seed),
+                  zeroshot_path=result_path(results_dir, "zeroshot", task, method, seed) if zero_shot else None)
+    st = read_status(stage.status)
+    if resume and st and st.get("complete") and stage.latest.exists():
+        train_identity(task, method, seed, prof, robots, device).check(load_checkpoint(stage.latest), stage.latest)
+        print(f"train {task} {method} seed{seed} ({prof.name}, {robots} robots) is complete: nothing to do")
+        export_if_missing(results_dir, checkpoint_dir, prof, task, method, seed, finetune=False, robots=robots)
+        return stage.csv_path
+    if complete_in_results(stage, results_dir, "train", prof, task, method, seed, robots, overwrite):
+        return stage.csv_path
+    bodies = robot_bodies(task, "train", prof.n_train_bodies, robots)
+    identity = RunIdentity.of("train", task, method, seed, prof, bodies, robots, device)
+    state = prepare_stage(stage, identity, resume, overwrite)
+    seed_everything(seed)
+    env = make_vecenv(task, bodies, prof.ppo.n_envs, seed, n_threads, arch)
+    model = build_model(method, env.global_dim, prof.model_overrides).to(device)
+    trainer = PPOTrainer(env, model, bodies, prof.ppo, seed=seed, total_iterations=prof.iterations, device=device)
+    evaluator = run_evaluator(task, bodies, prof, n_threads, device)
+    unseen = zero_shot_evaluator(task, prof, seed, robots, n_threads, device) if zero_shot else None
+    try:
+        ppo_loop(stage, trainer, evaluator, identity, prof, device, state, progress, unseen)
+    finally:
+        close_envs(env, evaluator.env)
+        if unseen is not None:
+            unseen.close()
+    export_policy(task, method, seed, prof.name, finetune=False, results_dir=results_dir,
+                  checkpoint_dir=checkpoint_dir, robots=robots)
+    return stage.csv_path
+
