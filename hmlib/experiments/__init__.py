@@ -41,7 +41,8 @@ and resumed run ends with exactly the rows of an uninterrupted one (``wall_s`` a
 Modules: :mod:`~hmlib.experiments.common` (names, profile, seeds, bodies, simulators, models,
 evaluators, the prologue that opens a trained run), :mod:`~hmlib.experiments.identity` (a run's
 identity and the checkpoint check), :mod:`~hmlib.experiments.loop` (the evaluate-record-checkpoint
-loop), one module per runner, and :mod:`~hmlib.experiments.commands` (argparse).
+loop), one module per runner (``training``, ``finetuning`` (transfer), ``zeroshot``, ``export``,
+``attention_analysis``), and :mod:`~hmlib.experiments.commands` (argparse).
 
 Determinism: the training envs are reset (with a seed derived from the run seed and the
 iteration) right after every checkpoint, and the checkpoint holds every RNG state, so the
@@ -49,14 +50,14 @@ environments never need saving.
 """
 from __future__ import annotations
 
-from hmlib.experiments.attention import attention
+from hmlib.experiments.attention_analysis import attention
 from hmlib.experiments.common import (HM_METHODS, KNOWN_METHODS, build_model, make_vecenv, robot_bodies, run_evaluator,
                                       run_profile, validate)
 from hmlib.experiments.export import export_policy, policy_exported, policy_fine_tunable
 from hmlib.experiments.identity import RunIdentity
 from hmlib.experiments.loop import rows_complete
-from hmlib.experiments.train import train
-from hmlib.experiments.transfer import transfer
+from hmlib.experiments.training import train
+from hmlib.experiments.finetuning import transfer
 from hmlib.experiments.zeroshot import zero_shot
 
 __all__ = ["HM_METHODS", "KNOWN_METHODS", "RunIdentity", "attention", "build_model", "export_policy", "make_vecenv",

@@ -8,11 +8,11 @@ import sys
 
 import hmlib
 from hmlib.device import add_device_argument
-from hmlib.experiments.attention import ATTENTION_SOURCES, START_UP_STEPS, attention
+from hmlib.experiments.attention_analysis import ATTENTION_SOURCES, START_UP_STEPS, attention
 from hmlib.experiments.common import CHECKPOINT_SOURCES, KNOWN_METHODS, run_profile
 from hmlib.experiments.export import export_policy
-from hmlib.experiments.train import train
-from hmlib.experiments.transfer import transfer
+from hmlib.experiments.training import train
+from hmlib.experiments.finetuning import transfer
 from hmlib.experiments.zeroshot import zero_shot
 from hmlib.precision import add_precision_argument
 from hmlib.robots import ROBOT_SETS
