@@ -4,9 +4,10 @@ runners must give byte-identical rows (wall-clock columns aside).
 The chain: Pusher-v0, hm-d, seed 0, profile smoke (fp32), one thread: train, transfer, and the
 attention analysis of the best training checkpoint (its last layer). Rows depend on the CPU's
 kernels, so they are kept per CPU kind (:func:`hmlib.costs.machine_kind`) under
-``tests/fixtures/smoke_rows/<kind>/``. Record them (with the code whose rows are the reference)::
+``tests/fixtures/smoke_rows/<kind>/``. Record them from a checkout of the code whose rows are the
+reference (``PYTHONPATH`` puts that checkout's ``hmlib`` before any installed one)::
 
-    python tests/_smoke_rows.py            # writes tests/fixtures/smoke_rows/<this machine's kind>/
+    PYTHONPATH=. python tests/_smoke_rows.py   # writes tests/fixtures/smoke_rows/<this machine's kind>/
 """
 from __future__ import annotations
 
