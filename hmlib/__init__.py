@@ -17,6 +17,10 @@ EXTENSION_METHODS: tuple[str, ...] = ("hm-nd",)
 ALL_METHODS: tuple[str, ...] = METHODS + EXTENSION_METHODS
 HM_METHODS: tuple[str, ...] = ("hm-d", "hm-n", "hm-nd")
 """The HeteroMorpheus variants (heterogeneous graphs; the attention analysis is theirs)."""
+STAGES: tuple[str, ...] = ("train", "transfer", "attention")
+"""The stages of a run's chain, in order (the sweep runs them; train writes the zero-shot curve too)."""
+ATTENTION_TASKS: tuple[str, ...] = ("Pusher-v0",)
+"""The tasks the attention analysis runs on (the paper's Fig. 5), for :data:`HM_METHODS`."""
 
 
 def make(task_id: str, body: Any, connections: Any = None, **kwargs: Any):

@@ -30,7 +30,7 @@ try:  # submitit is pinned in environment.txt; the local executor works without 
 except ImportError:  # pragma: no cover
     _Checkpointable = object  # type: ignore[assignment,misc]
 
-STAGES: tuple[str, ...] = ("train", "transfer", "attention")
+STAGES: tuple[str, ...] = hmlib.STAGES
 EXECUTORS: tuple[str, ...] = ("local", "slurm", "submitit-local")
 DEFAULT_LOG_DIR = "logs/submitit"
 
@@ -65,8 +65,9 @@ def _checkpoint_state(checkpoint_dir: str | Path, prof: Profile, task: str, meth
 
 
 def attention_applies(task: str, method: str) -> bool:
-    """The attention analysis is run for Pusher-v0 and the HM methods only (the paper's Fig. 5)."""
-    return task == "Pusher-v0" and method in HM_METHODS
+    """The attention analysis is run for :data:`hmlib.ATTENTION_TASKS` (Pusher-v0) and the HM methods
+    only (the paper's Fig. 5)."""
+    return task in hmlib.ATTENTION_TASKS and method in HM_METHODS
 
 
 @dataclass

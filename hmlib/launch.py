@@ -19,7 +19,7 @@ STAGES: dict[str, tuple[str, ...]] = {
     "zeroshot": ("train",),  # the zero-shot curve is written by training
 }
 #: the sweep analyses attention on these only (hmlib.grid.attention_applies)
-ATTENTION_TASKS: tuple[str, ...] = ("Pusher-v0",)
+ATTENTION_TASKS: tuple[str, ...] = hmlib.ATTENTION_TASKS
 ATTENTION_METHODS: tuple[str, ...] = hmlib.HM_METHODS
 
 
