@@ -77,6 +77,12 @@ class PPOConfig:
     paper's protocol: docs/fidelity.md). With "body", an unseen body's statistics are gathered from a
     rollout of the FROZEN policy on it before zero-shot (no update, no weight change), and keep
     updating during fine-tuning (see :func:`hmlib.ppo.gather_obs_stats`)."""
+    empty_inputs: str = "zero"
+    """Node inputs of EMPTY cells: "zero" = 0 after normalisation, left out of the statistics (ours);
+    "paper" = the paper's code's, minus the robot's absolute COM (x four times, then y four times:
+    the corners are left at 0 before the COM is subtracted), counted in the statistics and
+    normalised like any other cell's (see :meth:`hmlib.ppo.ObsNormalizer.inputs`). With
+    ``model.mask_empty=False`` MetaMorph then sees the absolute position as the paper's does."""
     obs_clip: float = 10.0
     """Normalised observations are clipped to +-obs_clip."""
     reward_clip: float = 10.0
@@ -111,6 +117,9 @@ class PPOConfig:
             raise ValueError("PPOConfig.gamma must be in (0, 1] and gae_lambda in [0, 1]")
         if self.node_stats not in NODE_STATS:
             raise ValueError(f"PPOConfig.node_stats must be one of {', '.join(NODE_STATS)}, got {self.node_stats!r}")
+        if self.empty_inputs not in EMPTY_INPUTS:
+            raise ValueError(f"PPOConfig.empty_inputs must be one of {', '.join(EMPTY_INPUTS)}, "
+                             f"got {self.empty_inputs!r}")
         if self.adv_norm_scope not in ADV_NORM_SCOPES:
             raise ValueError(f"PPOConfig.adv_norm_scope must be one of {', '.join(ADV_NORM_SCOPES)}, "
                              f"got {self.adv_norm_scope!r}")
@@ -124,6 +133,7 @@ class PPOConfig:
 
 
 NODE_STATS: tuple[str, ...] = ("kind", "cell", "body")
+EMPTY_INPUTS: tuple[str, ...] = ("zero", "paper")
 ADV_NORM_SCOPES: tuple[str, ...] = ("batch", "body")
 PRECISION_CHOICES: tuple[str, ...] = ("fp32", "bf16", "auto")
 

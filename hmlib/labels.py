@@ -18,6 +18,7 @@ OVERRIDE_LABELS: dict[str, str] = {
     "precision=fp32": "fp32", "precision=bf16": "bf16",
     "model.pos_std=1.0": "std-1 position embedding",
     "model.mask_empty=False": "empty cells not masked",
+    "empty_inputs=paper": "empty cells carry -COM (the paper's inputs)",
     "model.embed_bias=default": "PyTorch's embedding bias init",
 }
 

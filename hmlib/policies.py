@@ -23,6 +23,8 @@ lists / dicts, loadable with ``torch.load(weights_only=True)``:
   With per-body statistics (node_stats="body") they are those of the run's own bodies (``train_bodies``
   for phase "train", ``unseen_bodies`` for "finetune"); evaluating other bodies first gathers theirs
   from a rollout of the frozen policy (:func:`hmlib.ppo.gather_obs_stats`, as ``transfer`` does).
+  The state also says what empty cells are given (``empty_inputs``: "zero", or "paper", minus the
+  robot's COM; files without it: "zero"), so evaluation feeds the policy the inputs it trained on.
 
 Python API::
 
@@ -227,10 +229,13 @@ class Policy:
                 out.body_globals[i].load_state_dict(tmp.body_globals[k].state_dict())
         return out
 
-    def act(self, nodes: np.ndarray, globals_: np.ndarray, bodies: Sequence[np.ndarray]) -> np.ndarray:
+    def act(self, nodes: np.ndarray, globals_: np.ndarray, bodies: Sequence[np.ndarray],
+            com: np.ndarray | None = None) -> np.ndarray:
         """Mean action [E, 25] (0 off the actuators) for raw observations nodes [E, 25, 8] and
         globals [E, G] of envs running ``bodies`` (one [5, 5] body per env), normalised with the
-        frozen statistics. The env applies ``clip(1 + a, 0.6, 1.6)`` (``VecEnv.step``)."""
+        frozen statistics. ``com`` [E, 2]: the robots' COM (``Obs.com``), needed by a policy trained
+        with empty_inputs="paper" (``obs_norm.empty_inputs``), whose empty cells carry minus it.
+        The env applies ``clip(1 + a, 0.6, 1.6)`` (``VecEnv.step``)."""
         import torch
 
         from hmlib.ppo import cell_masks, deterministic_action
@@ -249,7 +254,7 @@ class Policy:
                                  f"its {self.own_split} bodies; use evaluate() / normalizer(), which gather "
                                  f"them for other bodies")
             body_index = np.asarray(index, dtype=np.int64)
-        n, g = self.obs_norm.normalize(nodes, globals_, cell_masks(bodies), body_index)
+        n, g = self.obs_norm.normalize(nodes, globals_, cell_masks(bodies), body_index, com=com)
         with torch.no_grad():
             return deterministic_action(self.model, n, g, self.model.graphs(list(bodies))).numpy().astype(np.float64)
 

@@ -8,12 +8,14 @@ drawn from one permutation of all samples, so they mix bodies.
 
 Normalisers:
 - :class:`ObsNormalizer`: running mean/std per feature KIND: the 8 node features are shared by
-  every cell of every body (only non-empty cells are counted and normalised; empty cells stay 0);
-  each global feature has its own. Clipped to +-10. Frozen (not updated) for evaluation and during
-  transfer/fine-tuning. ``node_stats="cell"``: per (cell slot, feature), shared by bodies;
-  ``node_stats="body"``: per body and (cell slot, feature), globals per body (the original's one
-  VecNormalize per robot); an unseen body's statistics then come from :func:`gather_obs_stats`, a
-  rollout of the frozen policy (no update), and keep updating while fine-tuning on it.
+  every cell of every body (only non-empty cells are counted and normalised; empty cells stay 0;
+  ``empty_inputs="paper"``: empty cells carry minus the robot's COM, counted and normalised like
+  the others, as in the paper's code); each global feature has its own. Clipped to +-10. Frozen
+  (not updated) for evaluation and during transfer/fine-tuning. ``node_stats="cell"``: per (cell
+  slot, feature), shared by bodies; ``node_stats="body"``: per body and (cell slot, feature),
+  globals per body (the original's one VecNormalize per robot); an unseen body's statistics then
+  come from :func:`gather_obs_stats`, a rollout of the frozen policy (no update), and keep updating
+  while fine-tuning on it.
 - :class:`RewardScaler`: per body, rewards are divided by the running std of the discounted return
   of that body's envs (SB3 VecNormalize rule, pooled over the body's copies), clipped to +-10.
 
@@ -30,7 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from hmlib.config import PPOConfig
+from hmlib.config import EMPTY_INPUTS, PPOConfig
 from hmlib.precision import resolve as resolve_precision
 from hmlib.precision import warn_if_emulated
 
@@ -96,15 +98,21 @@ class ObsNormalizer:
     RunningMeanStd([25, 8]) and one RunningMeanStd([G]) per body (``n_bodies`` of them; ``update``
     and ``normalize`` then need ``body_index`` [E], the body of each env). ``normalize`` returns
     float32 tensors, clipped to +-clip, with empty cells set to exactly 0.
+
+    ``empty_inputs`` (``PPOConfig.empty_inputs``, kept in the state so that checkpoints and policy
+    files carry it): "zero" as above; "paper": the node inputs are first made the paper's code's
+    (:meth:`inputs`: an empty cell's 8 features are minus the robot's COM, ``com`` [E, 2], which
+    ``update`` and ``normalize`` then need), and every cell, empty or not, is counted and normalised.
     """
 
     def __init__(self, global_dim: int, clip: float = 10.0, eps: float = 1e-8, enabled: bool = True,
-                 node_stats: str = "kind", n_bodies: int | None = None) -> None:
+                 node_stats: str = "kind", n_bodies: int | None = None, empty_inputs: str = "zero") -> None:
         if node_stats not in ("kind", "cell", "body"):
             raise ValueError(f"node_stats must be 'kind', 'cell' or 'body', got {node_stats!r}")
         if node_stats == "body" and (n_bodies is None or int(n_bodies) < 1):
             raise ValueError(f"node_stats='body' needs n_bodies >= 1, got {n_bodies!r}")
         self.node_stats = node_stats
+        self.empty_inputs = _check_empty_inputs(empty_inputs)
         self.nodes = RunningMeanStd(NODE_DIM)
         self.cells = [RunningMeanStd(NODE_DIM) for _ in range(N_CELLS)] if node_stats == "cell" else []
         self.globals = RunningMeanStd(global_dim)
@@ -126,7 +134,8 @@ class ObsNormalizer:
         """A copy for another set of bodies: per-body statistics (node_stats "body") fresh for
         ``n_bodies`` bodies, to be filled by :func:`gather_obs_stats`; everything else copied."""
         other = ObsNormalizer(self.global_dim, self.clip, self.eps, self.enabled, node_stats=self.node_stats,
-                              n_bodies=n_bodies if self.node_stats == "body" else None)
+                              n_bodies=n_bodies if self.node_stats == "body" else None,
+                              empty_inputs=self.empty_inputs)
         state = self.state_dict()
         state["body_nodes"], state["body_globals"] = other.state_dict()["body_nodes"], other.state_dict()["body_globals"]
         other.load_state_dict(state)
@@ -140,20 +149,40 @@ class ObsNormalizer:
             raise ValueError(f"body_index must hold {n_envs} indices in 0..{self.n_bodies - 1}, got {bi.tolist()[:8]}")
         return bi
 
+    def inputs(self, nodes: np.ndarray, cell_mask: np.ndarray, com: np.ndarray | None = None) -> np.ndarray:
+        """The raw node inputs [E, 25, 8] of the policy, before normalisation: ``nodes`` (the env's
+        ``Obs.nodes``: corners relative to the COM, 0 for empty cells) itself with
+        ``empty_inputs="zero"``; with "paper" a copy whose empty cells (``cell_mask`` [E, 25] False)
+        hold the paper's code's ``0 - COM``: ``-com[:, 0]`` four times, then ``-com[:, 1]`` four
+        times, ``com`` [E, 2] the robot's absolute COM (``Obs.com``)."""
+        if self.empty_inputs == "zero":
+            return nodes
+        nodes = np.asarray(nodes)
+        if com is None:
+            raise ValueError("empty_inputs='paper' needs the robots' COM (com [E, 2], the env's Obs.com)")
+        com = np.asarray(com, dtype=np.float64)
+        if com.shape != (nodes.shape[0], 2):
+            raise ValueError(f"com must have shape ({nodes.shape[0]}, 2), got {com.shape}")
+        empty = np.repeat(-com, NODE_DIM // 2, axis=1)                  # [E, 8]: -x x4, -y x4
+        return np.where(np.asarray(cell_mask, dtype=bool)[..., None], nodes, empty[:, None, :])
+
     def update(self, nodes: np.ndarray, globals_: np.ndarray, cell_mask: np.ndarray,
-               body_index: np.ndarray | None = None) -> None:
+               body_index: np.ndarray | None = None, com: np.ndarray | None = None) -> None:
         """nodes: [E, 25, 8]; globals_: [E, G]; cell_mask: [E, 25] bool (non-empty cells);
-        body_index: [E] body of each env (needed by node_stats="body", ignored otherwise)."""
+        body_index: [E] body of each env (needed by node_stats="body", ignored otherwise);
+        com: [E, 2] the robots' COM (needed by empty_inputs="paper", ignored otherwise)."""
         if not self.enabled:
             return
-        nodes = np.asarray(nodes)
+        nodes = self.inputs(np.asarray(nodes), cell_mask, com)
         if self.node_stats == "body":  # only the per-body statistics (the shared ones are not used)
             bi = self._bodies(body_index, nodes.shape[0])
-            for b in np.unique(bi):  # a body's empty cells are always empty: their moments stay unused
+            for b in np.unique(bi):  # "zero": a body's empty cells are always 0, their moments stay unused
                 self.body_nodes[b].update(nodes[bi == b])
                 self.body_globals[b].update(np.asarray(globals_)[bi == b])
             return
         mask = np.asarray(cell_mask, dtype=bool)
+        if self.empty_inputs == "paper":  # every cell counts
+            mask = np.ones_like(mask)
         self.nodes.update(nodes[mask])  # [M, 8]
         for c, rms in enumerate(self.cells):
             rms.update(nodes[mask[:, c], c])
@@ -178,10 +207,12 @@ class ObsNormalizer:
         return nm, nv, self.globals.mean, self.globals.var
 
     def normalize(self, nodes: np.ndarray, globals_: np.ndarray, cell_mask: np.ndarray,
-                  body_index: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Normalised (nodes [E, 25, 8] float32, globals [E, G] float32); ``body_index`` [E] as in
-        :meth:`update`."""
-        nodes = np.asarray(nodes, dtype=np.float64)
+                  body_index: np.ndarray | None = None,
+                  com: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Normalised (nodes [E, 25, 8] float32, globals [E, G] float32); ``body_index`` [E] and
+        ``com`` [E, 2] as in :meth:`update` (empty cells 0 with empty_inputs="zero", normalised
+        ``-COM`` with "paper")."""
+        nodes = self.inputs(np.asarray(nodes, dtype=np.float64), cell_mask, com)
         globals_ = np.asarray(globals_, dtype=np.float64)
         if self.enabled:
             mean, var, gmean, gvar = self._moments(nodes.shape[0], body_index)
@@ -189,7 +220,8 @@ class ObsNormalizer:
             g = np.clip((globals_ - gmean) / np.sqrt(gvar + self.eps), -self.clip, self.clip)
         else:
             n, g = nodes, globals_
-        n = n * np.asarray(cell_mask, dtype=np.float64)[..., None]
+        if self.empty_inputs == "zero":
+            n = n * np.asarray(cell_mask, dtype=np.float64)[..., None]
         return torch.from_numpy(n.astype(np.float32)), torch.from_numpy(g.astype(np.float32))
 
     def state_dict(self) -> dict[str, Any]:
@@ -197,13 +229,15 @@ class ObsNormalizer:
                 "cells": [r.state_dict() for r in self.cells], "node_stats": self.node_stats,
                 "body_nodes": [r.state_dict() for r in self.body_nodes],
                 "body_globals": [r.state_dict() for r in self.body_globals],
-                "global_dim": self.global_dim, "clip": self.clip, "eps": self.eps, "enabled": self.enabled}
+                "global_dim": self.global_dim, "clip": self.clip, "eps": self.eps, "enabled": self.enabled,
+                "empty_inputs": self.empty_inputs}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if int(state["global_dim"]) != self.global_dim:
             raise ValueError(f"observation statistics are for {state['global_dim']} global features, "
                              f"this task has {self.global_dim}")
         self.node_stats = state.get("node_stats", "kind")
+        self.empty_inputs = _check_empty_inputs(state.get("empty_inputs", "zero"))  # older states: "zero"
         self.cells = [RunningMeanStd(NODE_DIM) for _ in state.get("cells", [])]
         for r, st in zip(self.cells, state.get("cells", [])):
             r.load_state_dict(st)
@@ -215,6 +249,12 @@ class ObsNormalizer:
         self.nodes.load_state_dict(state["nodes"])
         self.globals.load_state_dict(state["globals"])
         self.clip, self.eps, self.enabled = float(state["clip"]), float(state["eps"]), bool(state["enabled"])
+
+
+def _check_empty_inputs(value: str) -> str:
+    if value not in EMPTY_INPUTS:
+        raise ValueError(f"empty_inputs must be one of {', '.join(EMPTY_INPUTS)}, got {value!r}")
+    return value
 
 
 class RewardScaler:
@@ -407,7 +447,10 @@ class PPOTrainer:
         self.graph_env = self.graph_all[self.body_ids]                # per env [E, ...]
         self.obs_norm = obs_norm if obs_norm is not None else ObsNormalizer(
             env.global_dim, cfg.obs_clip, cfg.norm_eps, enabled=cfg.norm_obs, node_stats=cfg.node_stats,
-            n_bodies=self.n_bodies)
+            n_bodies=self.n_bodies, empty_inputs=cfg.empty_inputs)
+        if self.obs_norm.empty_inputs != cfg.empty_inputs:
+            raise ValueError(f"the observation normaliser gives empty cells {self.obs_norm.empty_inputs!r} inputs, "
+                             f"the config asks for empty_inputs={cfg.empty_inputs!r}")
         self.freeze_obs = bool(freeze_obs)
         self.reward_scaler = RewardScaler(self.body_index, self.n_bodies, cfg.gamma, cfg.reward_clip,
                                           cfg.norm_eps, enabled=cfg.norm_reward)
@@ -426,8 +469,8 @@ class PPOTrainer:
 
     def _prep(self, obs: Any, update: bool) -> tuple[torch.Tensor, torch.Tensor]:
         if update and not self.freeze_obs:
-            self.obs_norm.update(obs.nodes, obs.globals, self.cell_mask, self.body_index)
-        n, g = self.obs_norm.normalize(obs.nodes, obs.globals, self.cell_mask, self.body_index)
+            self.obs_norm.update(obs.nodes, obs.globals, self.cell_mask, self.body_index, com=obs.com)
+        n, g = self.obs_norm.normalize(obs.nodes, obs.globals, self.cell_mask, self.body_index, com=obs.com)
         return n.to(self.device), g.to(self.device)
 
     @torch.no_grad()
@@ -454,8 +497,9 @@ class PPOTrainer:
             scaled = self.reward_scaler(reward, done)
             boot = truncated & ~terminated
             if self.cfg.bootstrap_truncation and boot.any():
-                fn, fg = self.obs_norm.normalize(info["final_obs"].nodes, info["final_obs"].globals, self.cell_mask,
-                                                 self.body_index)
+                final = info["final_obs"]
+                fn, fg = self.obs_norm.normalize(final.nodes, final.globals, self.cell_mask, self.body_index,
+                                                 com=final.com)
                 idx = torch.as_tensor(np.flatnonzero(boot), device=dev)
                 v_final = self.model.value(fn.to(dev)[idx], fg.to(dev)[idx], self.graph_env[idx])
                 trunc_values[t, idx] = v_final.float()
@@ -608,8 +652,8 @@ def gather_obs_stats(env: Any, model: nn.Module, obs_norm: ObsNormalizer, bodies
     gen = torch.Generator(device=device).manual_seed(int(seed))
     obs = env.reset(seed=int(seed))
     for _ in range(int(steps)):
-        obs_norm.update(obs.nodes, obs.globals, mask, body_index)
-        n, g = obs_norm.normalize(obs.nodes, obs.globals, mask, body_index)
+        obs_norm.update(obs.nodes, obs.globals, mask, body_index, com=obs.com)
+        n, g = obs_norm.normalize(obs.nodes, obs.globals, mask, body_index, com=obs.com)
         action = sampled_action(model, n.to(device), g.to(device), graph, gen)
         obs, _reward, _term, _trunc, _info = env.step(action.cpu().numpy().astype(np.float64))
     return int(steps) * int(env.num_envs)
@@ -672,7 +716,7 @@ class Evaluator:
         if observer is not None:
             observer(0, active.copy())
         for t in range(self.max_steps):
-            n, g = obs_norm.normalize(obs.nodes, obs.globals, self.cell_mask, self.body_index)
+            n, g = obs_norm.normalize(obs.nodes, obs.globals, self.cell_mask, self.body_index, com=obs.com)
             if gen is not None:
                 action = sampled_action(model, n.to(device), g.to(device), graph, gen)
             else:

@@ -66,6 +66,7 @@ def plan(source: str, target: str, results_dir: str | Path = "results",
          checkpoint_dir: str | Path = "checkpoints", trust_rows: bool = False) -> Plan:
     """Find what carries ``source`` and check that relabelling it ``target`` is true and safe."""
     from hmlib.config import get_profile
+    from hmlib.experiments.identity import config_differences
     from hmlib.storage import load_checkpoint
 
     results_dir, checkpoint_dir = Path(results_dir), Path(checkpoint_dir)
@@ -108,8 +109,8 @@ def plan(source: str, target: str, results_dir: str | Path = "results",
             out.problems.append(f"{p} names profile {ck.get('profile')!r}, not {source!r}")
             continue
         have = _comparable(ck.get("config") or {})
-        if have != expect:
-            diff = sorted(k for k in set(have) | set(expect) if have.get(k) != expect.get(k))
+        diff = config_differences(have, expect)
+        if diff:
             out.problems.append(f"{p}: its configuration is not what {target!r} means now (differs in "
                                 f"{', '.join(diff)}); that name would be false")
     if not out.checkpoint_files and (out.csv_files or out.npz_files) and not trust_rows:

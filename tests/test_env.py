@@ -332,6 +332,29 @@ def test_vecenv_auto_reset_with_engine():
     assert not np.array_equal(info["final_obs"].nodes, first.nodes)
 
 
+def test_obs_com_is_the_mean_of_the_robot_points():
+    """Obs.com [E, 2] is the mean of the robot's point positions (``object_positions``), the COM the
+    node features are relative to; an auto-reset env gets its fresh COM, final_obs keeps the last."""
+    env = VecEnv("Walker-v0", [BODY_A, BODY_B], threads=1)
+    env.max_episode_steps = 3
+    first = env.reset()
+    rng = np.random.default_rng(0)
+    for k in range(3):
+        obs, r, term, trunc, info = env.step(rng.uniform(-0.4, 0.6, size=(2, 25)))
+        assert obs.com.shape == (2, 2) and info["final_obs"].com.shape == (2, 2)
+        for e in range(2):
+            pts = env.object_positions("robot", e)                         # [2, n]
+            np.testing.assert_allclose(obs.com[e], pts.mean(axis=1), rtol=0, atol=1e-14)
+            corners = env.scenes[e].robot_cell_corners                     # [25, 4], -1 for empty cells
+            full = corners[:, 0] >= 0
+            np.testing.assert_allclose(obs.nodes[e, full, :4] + obs.com[e, 0], pts[0][corners[full]], atol=1e-14)
+            np.testing.assert_allclose(obs.nodes[e, full, 4:] + obs.com[e, 1], pts[1][corners[full]], atol=1e-14)
+    assert trunc.all()
+    np.testing.assert_array_equal(obs.com, first.com)
+    assert not np.allclose(info["final_obs"].com, first.com)
+    env.close()
+
+
 @pytest.mark.filterwarnings("ignore::UserWarning")
 @pytest.mark.parametrize("task", hmlib.TASKS)
 def test_gymnasium_env_checker(task):

@@ -340,6 +340,47 @@ def test_catcher_evaluation_uses_the_fixed_offsets_per_episode(tmp_path):
     assert not np.array_equal(off[0], off[1])  # episode 0 and 1 of a body: different packages
 
 
+def test_a_policy_trained_with_the_papers_empty_inputs_is_evaluated_with_them(tmp_path):
+    """empty_inputs="paper": the file's statistics say so, act() needs the COM, and evaluate()
+    gives empty cells minus the COM as the run's evaluation does (MetaMorph unmasked: they matter)."""
+    from hmlib.ppo import cell_masks
+
+    profile = "smoke+empty_inputs=paper+model.mask_empty=False"
+    ck, _ = fake_checkpoint("Walker-v0", "metamorph", profile=profile)
+    prof = get_profile(profile)
+    train = ex.robot_bodies("Walker-v0", "train", prof.n_train_bodies)
+    unseen = ex.robot_bodies("Walker-v0", "unseen", prof.n_unseen_bodies)
+    rng = np.random.default_rng(0)
+    norm = ObsNormalizer(2, empty_inputs="paper")
+    mask = cell_masks(train)[rng.integers(0, len(train), 40)]
+    norm.update(rng.normal(0.0, 0.1, (40, 25, 8)) * mask[..., None], rng.normal(size=(40, 2)), mask,
+                com=rng.uniform(0.5, 3.0, (40, 2)))
+    ck["trainer"]["obs_norm"] = norm.state_dict()
+    path = storage.policy_path(tmp_path, profile, "Walker-v0", "metamorph", 0)
+    storage.save_checkpoint(path, P.from_checkpoint(ck, train, unseen))
+    pol = P.load(path, precision="fp32")
+    assert pol.obs_norm.empty_inputs == "paper" and pol.identity["config"]["ppo"]["empty_inputs"] == "paper"
+    assert not cell_masks(train).all()                                   # the bodies have empty cells
+    nodes, glob = _random_obs(train, 2)
+    com = rng.uniform(0.5, 3.0, (len(train), 2))
+    with pytest.raises(ValueError, match="needs the robots' COM"):
+        pol.act(nodes, glob, train)
+    rounded, paper = _rounded_model(ck, "metamorph", 2)
+    assert paper.empty_inputs == "paper"
+    n, g = paper.normalize(nodes, glob, cell_masks(train), com=com)
+    want = rounded.mean_action(n, g, rounded.graphs(train)).detach().numpy()
+    assert np.array_equal(pol.act(nodes, glob, train, com=com), want.astype(np.float64))
+    df = P.evaluate(pol, "Walker-v0", "train", max_steps=5)
+    ev = ex.run_evaluator("Walker-v0", train, dataclasses.replace(prof, eval_max_steps=5), 1, "cpu")
+    zero = ObsNormalizer(2)
+    zero.load_state_dict({**norm.state_dict(), "empty_inputs": "zero"})  # the same statistics, empty cells 0
+    try:
+        assert np.array_equal(df["return"].to_numpy(), ev.evaluate(rounded, paper).mean(axis=1))
+        assert not np.array_equal(df["return"].to_numpy(), ev.evaluate(rounded, zero).mean(axis=1))
+    finally:
+        ev.env.close()
+
+
 @pytest.mark.parametrize("task", ["UpStepper-v0", "Pusher-v0", "Carrier-v0"])
 def test_evaluate_runs_on_every_task(tmp_path, task):
     pol = P.load(fake_policy(tmp_path, task, "amorpheus"))

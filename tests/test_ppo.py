@@ -362,3 +362,152 @@ def test_obs_normalizer_body_mode_keeps_statistics_per_body():
     fresh = norm.for_new_bodies(4)
     assert fresh.n_bodies == 4 and fresh.body_nodes[0].count < 1 and fresh.clip == norm.clip
     assert norm.nodes.count < 1                                    # body mode keeps only per-body statistics
+
+
+# ----------------------------------------------------------------------------- empty-cell inputs
+
+EMPTY_BODIES = [np.array([[0, 0, 0, 0, 0], [0, 1, 4, 0, 0], [0, 2, 3, 2, 0], [0, 1, 0, 1, 0], [0, 1, 0, 1, 0]]),
+                np.array([[0, 0, 0, 0, 0], [0, 0, 0, 0, 0], [3, 3, 3, 3, 3], [3, 0, 0, 0, 3], [3, 0, 0, 0, 3]])]
+
+
+def _paper_case(seed: int = 4):
+    """3 envs (bodies 0, 1, 0) of hand-made node features (0 at empty cells, as the env gives them),
+    globals and absolute COMs: (body_index [3], mask [3, 25], nodes [3, 25, 8], glob [3, 2], com [3, 2])."""
+    rng = np.random.default_rng(seed)
+    body_index = np.array([0, 1, 0])
+    mask = np.stack([b.reshape(-1) != 0 for b in EMPTY_BODIES])[body_index]
+    nodes = rng.normal(0.0, 0.1, (3, 25, 8)) * mask[..., None]
+    return body_index, mask, nodes, rng.normal(size=(3, 2)), rng.uniform(0.5, 3.0, (3, 2))
+
+
+def test_empty_inputs_paper_gives_empty_cells_minus_the_com_of_a_real_step():
+    from hmlib.ppo import cell_masks
+    from hmlib.sim import VecEnv
+
+    env = VecEnv("Walker-v0", EMPTY_BODIES, threads=1)
+    env.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        obs, *_ = env.step(rng.uniform(-0.4, 0.6, size=(2, 25)))
+    mask = cell_masks(EMPTY_BODIES)
+    raw = obs.nodes.copy()
+    x = ObsNormalizer(2, empty_inputs="paper").inputs(obs.nodes, mask, obs.com)
+    assert x.shape == (2, 25, 8) and np.array_equal(obs.nodes, raw)          # the env's observation untouched
+    for e in range(2):
+        com = env.object_positions("robot", e).mean(axis=1)                   # [2]: from the robot's points
+        want = np.repeat(-com, 4)                                             # -x four times, then -y
+        np.testing.assert_allclose(x[e, ~mask[e]], np.broadcast_to(want, ((~mask[e]).sum(), 8)), rtol=0, atol=1e-14)
+        assert np.array_equal(x[e, mask[e]], obs.nodes[e, mask[e]])           # voxels: relative corners as before
+        assert np.abs(com).min() > 0.1
+    assert ObsNormalizer(2).inputs(obs.nodes, mask, obs.com) is obs.nodes    # "zero": the env's own
+    with pytest.raises(ValueError, match="needs the robots' COM"):
+        ObsNormalizer(2, empty_inputs="paper").inputs(obs.nodes, mask)
+    with pytest.raises(ValueError, match=r"com must have shape \(2, 2\)"):
+        ObsNormalizer(2, empty_inputs="paper").inputs(obs.nodes, mask, obs.com[:1])
+    env.close()
+
+
+def test_empty_inputs_paper_counts_and_normalises_every_cell():
+    body_index, mask, nodes, glob, com = _paper_case()
+    empty = np.repeat(-com, 4, axis=1)[:, None, :]                            # [3, 1, 8]
+    inputs = np.where(mask[..., None], nodes, empty)
+    zero, paper = ObsNormalizer(2), ObsNormalizer(2, empty_inputs="paper")
+    zero.update(nodes, glob, mask, com=com)
+    paper.update(nodes, glob, mask, com=com)
+    assert zero.nodes.count == pytest.approx(mask.sum() + 1e-4)
+    assert paper.nodes.count == pytest.approx(3 * 25 + 1e-4)                  # empty cells counted too
+    assert np.allclose(paper.nodes.mean, inputs.reshape(-1, 8).mean(0), atol=1e-5)
+    n, _ = paper.normalize(nodes, glob, mask, com=com)
+    want = np.clip((inputs - paper.nodes.mean) / np.sqrt(paper.nodes.var + paper.eps), -10, 10)
+    assert np.array_equal(n.numpy(), want.astype(np.float32))
+    assert torch.all(n[torch.from_numpy(~mask)] != 0)                        # empty cells: normalised -COM
+    assert torch.all(zero.normalize(nodes, glob, mask, com=com)[0][torch.from_numpy(~mask)] == 0)
+    cell = ObsNormalizer(2, node_stats="cell", empty_inputs="paper")         # per slot: every env counts
+    cell.update(nodes, glob, mask, com=com)
+    assert all(r.count == pytest.approx(3 + 1e-4) for r in cell.cells)
+    body = ObsNormalizer(2, node_stats="body", n_bodies=2, empty_inputs="paper")
+    body.update(nodes, glob, mask, body_index, com=com)
+    slot = int(np.flatnonzero(~mask[0])[0])
+    assert np.allclose(body.body_nodes[0].mean[slot], inputs[[0, 2], slot].mean(0), rtol=1e-3)  # -COM of envs 0, 2
+    assert torch.all(body.normalize(nodes, glob, mask, body_index, com=com)[0][torch.from_numpy(~mask)] != 0)
+    raw, _ = ObsNormalizer(2, enabled=False, empty_inputs="paper").normalize(nodes, glob, mask, com=com)
+    assert np.array_equal(raw.numpy(), inputs.astype(np.float32))          # no normalisation: the raw inputs
+    with pytest.raises(ValueError, match="needs the robots' COM"):
+        paper.update(nodes, glob, mask)
+    other = ObsNormalizer(2)                                                 # the state carries the choice
+    other.load_state_dict(paper.state_dict())
+    assert other.empty_inputs == "paper"
+    assert torch.equal(other.normalize(nodes, glob, mask, com=com)[0], n)
+    assert paper.for_new_bodies(1).empty_inputs == "paper" and body.for_new_bodies(3).empty_inputs == "paper"
+    old = {k: v for k, v in paper.state_dict().items() if k != "empty_inputs"}  # a state from before the option
+    other.load_state_dict(old)
+    assert other.empty_inputs == "zero"
+
+
+def test_empty_inputs_default_is_zero_and_leaves_the_normaliser_as_it_was():
+    assert PPOConfig().empty_inputs == "zero"
+    assert all(p.ppo.empty_inputs == "zero" for p in PROFILES.values())
+    body_index, mask, nodes, glob, com = _paper_case()
+    a, b = ObsNormalizer(2), ObsNormalizer(2, node_stats="body", n_bodies=2)
+    a.update(nodes, glob, mask)
+    b.update(nodes, glob, mask, body_index)
+    a2, b2 = ObsNormalizer(2, empty_inputs="zero"), ObsNormalizer(2, node_stats="body", n_bodies=2)
+    a2.update(nodes, glob, mask, com=com)                                    # a COM given changes nothing
+    b2.update(nodes, glob, mask, body_index, com=com)
+    assert np.array_equal(a.nodes.mean, a2.nodes.mean) and np.array_equal(a.nodes.var, a2.nodes.var)
+    assert np.array_equal(b.body_nodes[1].mean, b2.body_nodes[1].mean)
+    for x, y, bi in ((a, a2, None), (b, b2, body_index)):
+        n, g = x.normalize(nodes, glob, mask, bi)
+        n2, g2 = y.normalize(nodes, glob, mask, bi, com=com)
+        assert torch.equal(n, n2) and torch.equal(g, g2) and torch.all(n[torch.from_numpy(~mask)] == 0)
+    assert a.state_dict()["empty_inputs"] == "zero"
+
+
+def test_empty_inputs_choices_override_and_label():
+    from hmlib.experiments.identity import _added_at_default
+    from hmlib.labels import profile_label
+
+    with pytest.raises(ValueError, match=r"PPOConfig.empty_inputs must be one of zero, paper, got 'com'"):
+        PPOConfig(empty_inputs="com")
+    with pytest.raises(ValueError, match=r"empty_inputs must be one of zero, paper, got 'minus'"):
+        ObsNormalizer(2, empty_inputs="minus")
+    state = ObsNormalizer(2).state_dict()
+    with pytest.raises(ValueError, match="empty_inputs must be one of zero, paper"):
+        ObsNormalizer(2).load_state_dict({**state, "empty_inputs": "bogus"})
+    with pytest.raises(ValueError, match="empty_inputs must be one of zero, paper"):
+        get_profile("cpu+empty_inputs=bogus")
+    prof = get_profile("cpu+empty_inputs=paper")
+    assert prof.ppo.empty_inputs == "paper" and prof.ppo.node_stats == "body"
+    assert profile_with_overrides("cpu", parse_overrides(["empty_inputs=paper"])).name == "cpu+empty_inputs=paper"
+    assert profile_with_overrides("cpu", {"empty_inputs": "zero"}).name == "cpu"  # the default: no suffix
+    assert profile_label("cpu+empty_inputs=paper") == "cpu, empty cells carry -COM (the paper's inputs)"
+    # a checkpoint from before the field belongs to a run that leaves it at its default, not to "paper"
+    old = {"ppo.lr": 1e-4}
+    assert _added_at_default("ppo.empty_inputs", old, {"ppo.lr": 1e-4, "ppo.empty_inputs": "zero"})
+    assert not _added_at_default("ppo.empty_inputs", old, {"ppo.lr": 1e-4, "ppo.empty_inputs": "paper"})
+
+
+def test_trainer_and_evaluator_give_empty_cells_the_normalised_com():
+    from hmlib.models import build
+    from hmlib.ppo import Evaluator, PPOTrainer, cell_masks
+    from hmlib.sim import VecEnv
+
+    torch.manual_seed(0)
+    env = VecEnv("Walker-v0", EMPTY_BODIES, threads=1)
+    model = build("metamorph", 2, mask_empty=False)
+    cfg = PPOConfig(n_envs=1, n_steps=3, n_epochs=1, minibatch_size=6, empty_inputs="paper")
+    trainer = PPOTrainer(env, model, EMPTY_BODIES, cfg)
+    assert trainer.obs_norm.empty_inputs == "paper"
+    trainer.reset_envs(0)
+    ro = trainer.collect()
+    assert trainer.obs_norm.nodes.count == pytest.approx(3 * 2 * 25 + 1e-4)
+    empty = torch.from_numpy(~cell_masks(EMPTY_BODIES))
+    for t in range(3):
+        for e in range(2):
+            x = ro.nodes[t, e][empty[e]]                                     # [n_empty, 8]
+            assert torch.all(x != 0) and torch.all(x == x[0])                # one normalised -COM per env
+    returns = Evaluator(env, EMPTY_BODIES, max_steps=2).evaluate(model, trainer.obs_norm)
+    assert returns.shape == (2, 1) and np.isfinite(returns).all()
+    with pytest.raises(ValueError, match="empty_inputs='zero'"):
+        PPOTrainer(env, model, EMPTY_BODIES, PPOConfig(n_envs=1, n_steps=3), obs_norm=trainer.obs_norm)
+    env.close()

@@ -100,7 +100,7 @@ def attention(task: str = "Pusher-v0", method: str = "hm-d", seed: int = 0, prof
     layer_idx = layer
     with torch.no_grad():
         for _t in range(steps):
-            n, g = obs_norm.normalize(obs.nodes, obs.globals, mask, body_ix)
+            n, g = obs_norm.normalize(obs.nodes, obs.globals, mask, body_ix, com=obs.com)
             n, g = n.to(device), g.to(device)
             maps = model.attention(n, g, graph, net=net)    # per layer [1, heads, 25, 25]
             n_layers = len(maps)

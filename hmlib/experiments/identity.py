@@ -64,7 +64,7 @@ class RunIdentity:
                 problems.append(f"{key}: checkpoint has {ck.get(key)!r}, this run wants {getattr(self, key)!r}")
         if ck.get("config") != self.config:
             a, b = _flatten(ck.get("config") or {}), _flatten(self.config)
-            diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and not _added_at_default(k, a, b))
+            diff = config_differences(ck.get("config") or {}, self.config)
             if diff:
                 problems.append("config differs in " + ", ".join(
                     f"{k} (checkpoint {a.get(k)!r} vs {b.get(k)!r})" for k in diff[:8]))
@@ -74,6 +74,13 @@ class RunIdentity:
         if problems:
             raise ValueError(f"checkpoint {path} does not belong to this run: " + "; ".join(problems)
                              + ". Use another --checkpoint-dir or --overwrite to start over.")
+
+
+def config_differences(checkpoint: dict[str, Any], expected: dict[str, Any]) -> list[str]:
+    """The flattened keys (``ppo.lr``) in which a checkpoint's config differs from ``expected``,
+    leaving out fields the checkpoint predates that ``expected`` leaves at their default."""
+    a, b = _flatten(checkpoint), _flatten(expected)
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and not _added_at_default(k, a, b))
 
 
 def _added_at_default(key: str, checkpoint: dict[str, Any], expected: dict[str, Any]) -> bool:

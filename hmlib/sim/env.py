@@ -31,9 +31,14 @@ class Obs(NamedTuple):
              points, then their y, minus the robot COM (sim units); zeros for empty cells.
     globals: [E, G] float64, Evogym's observation without the relative-position block, same order
              (Walker 2, UpStepper 14, Pusher 6, Carrier 6, Catcher 7).
+    com:     [E, 2] float64, the robot's absolute COM (x, y in m: the mean of its point positions as
+             ``object_positions("robot", e)`` reports them, what the rewards use); not a model input
+             itself: ``hmlib.ppo.ObsNormalizer`` gives it to empty cells with empty_inputs="paper".
+             None where the Obs was made without it.
     """
     nodes: np.ndarray
     globals: np.ndarray
+    com: np.ndarray | None = None
 
 
 def draw_catcher_offsets(rng: random.Random) -> tuple[int, int]:
@@ -151,7 +156,7 @@ class VecEnv:
       Catcher offsets (e.g. to replay a recording).
     * ``observe() -> Obs``: the current observation again.
 
-    Obs = ``Obs(nodes [E, 25, 8], globals [E, G])`` (see :class:`Obs`).
+    Obs = ``Obs(nodes [E, 25, 8], globals [E, G], com [E, 2])`` (see :class:`Obs`).
     """
 
     def __init__(self, task: str, bodies: Sequence[np.ndarray], copies: int = 1, seed: int = 0,
@@ -203,7 +208,7 @@ class VecEnv:
 
     # -- API --------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, catcher_offsets: Any = None) -> Obs:
-        """Reset all envs; returns Obs(nodes [E, 25, 8], globals [E, G]).
+        """Reset all envs; returns Obs(nodes [E, 25, 8], globals [E, G], com [E, 2]).
 
         ``seed`` re-seeds the per-env Catcher generators; ``catcher_offsets`` [E, 2] ints sets the
         Catcher offsets of this reset explicitly (later auto-resets draw from the generators)."""
@@ -245,7 +250,7 @@ class VecEnv:
 
     def _obs(self, snap: Snapshot) -> Obs:
         logic = self._core.logic
-        return Obs(logic.nodes(snap), logic.globals(snap))
+        return Obs(logic.nodes(snap), logic.globals(snap), snap.robot_com.copy())
 
     def engine_actions(self, actions: Any, raw: bool = False) -> np.ndarray:
         """Per-cell actions [E, 25] -> clipped Evogym actions at the actuators [E, A_max]."""
@@ -286,9 +291,11 @@ class VecEnv:
             fresh = self._obs(new)
             nodes = obs.nodes.copy()
             glob = obs.globals.copy()
+            com = obs.com.copy()
             nodes[ids] = fresh.nodes[ids]
             glob[ids] = fresh.globals[ids]
-            obs = Obs(nodes, glob)
+            com[ids] = fresh.com[ids]
+            obs = Obs(nodes, glob, com)
         info["episode_return"] = ep_ret
         info["episode_length"] = ep_len
         return obs, reward, terminated, truncated, info
