@@ -14,7 +14,7 @@ from hmlib.results import missing_runs, profile_seeds
 from hmlib.storage import KINDS, result_path
 
 #: sweep stages each kind of results needs (transfer and attention start from a trained run)
-STAGES: dict[str, tuple[str, ...]] = {
+STAGES_FOR_KIND: dict[str, tuple[str, ...]] = {
     "train": ("train",), "transfer": ("train", "transfer"), "attention": ("train", "attention"),
     "zeroshot": ("train",),  # the zero-shot curve is written by training
 }
@@ -32,15 +32,15 @@ def experiment_command(kind: str, params: Params, *, extra: Sequence[str] = ()) 
     parameter, relative to the project root) or else the sweep's default ``checkpoints/``.
     """
     import sys
-    if kind not in STAGES:
-        raise ValueError(f"unknown results kind {kind!r}; known: {', '.join(STAGES)}")
+    if kind not in STAGES_FOR_KIND:
+        raise ValueError(f"unknown results kind {kind!r}; known: {', '.join(STAGES_FOR_KIND)}")
     tasks, methods = list(params.tasks), list(params.methods)
     if kind == "attention":
         tasks = [t for t in tasks if t in ATTENTION_TASKS]
         methods = [m for m in methods if m in ATTENTION_METHODS]
     if not tasks or not methods:
         return None
-    cmd = [sys.executable, "-m", "hmlib", "sweep", "--profile", params.profile, "--stages", *STAGES[kind],
+    cmd = [sys.executable, "-m", "hmlib", "sweep", "--profile", params.profile, "--stages", *STAGES_FOR_KIND[kind],
            "--tasks", *tasks, "--methods", *methods]
     if params.seeds is not None:
         cmd += ["--seeds", *map(str, params.seeds)]
