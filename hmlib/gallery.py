@@ -143,7 +143,7 @@ def make_gallery(results_dir: str | Path = "results", figures_dir: str | Path = 
         policy = load(src, method=method, task=task, precision=precision, device=device)
         gallery_gif(policy, gif, max_steps=max_steps, threads=threads, device=device)
         if not quiet:
-            print(f"gallery: {gif} ({gif.stat().st_size / 1e6:.2f} MB) from {src}")
+            print(f"gallery: {shown_path(gif)} ({gif.stat().st_size / 1e6:.2f} MB) from {shown_path(src)}")
         out.append(gif)
     return out
 

@@ -320,8 +320,7 @@ def _build(data: dict[str, Any], path: Path | None) -> Policy:
     try:
         with torch.random.fork_rng(devices=[]):  # building initialises weights: leave the global RNG as it was
             model = build(str(data["method"]), int(data["global_dim"]), **dict(data["model_overrides"]))
-        model.load_state_dict(start_weights(data) if "critic" in data else
-                              {**model.state_dict(), **{f"actor.{k}": v for k, v in _floats(data["actor"]).items()}})
+        model.load_state_dict(model_state(data, model.state_dict()))
         model.eval()
         obs_norm = ObsNormalizer(int(data["global_dim"]))
         obs_norm.load_state_dict(data["obs_norm"])
@@ -344,6 +343,15 @@ def start_weights(data: dict[str, Any]) -> dict[str, Any]:
     return {**{f"actor.{k}": v for k, v in _floats(data["actor"]).items()},
             **{f"critic.{k}": v for k, v in _floats(data["critic"]).items()},
             **{k: v.clone() for k, v in dict(data.get("model_rest") or {}).items()}}
+
+
+def model_state(data: dict[str, Any], initial: dict[str, Any]) -> dict[str, Any]:
+    """The model state dict a policy dict gives (floating tensors float32): :func:`start_weights`
+    for a file with its critic; for an actor-only file (format 1) ``initial`` (a freshly built
+    model's state dict: its critic stays untrained) with the file's actor."""
+    if "critic" in data:
+        return start_weights(data)
+    return {**initial, **{f"actor.{k}": v for k, v in _floats(data["actor"]).items()}}
 
 
 def read(path: str | Path, **expect: Any) -> dict[str, Any]:

@@ -57,7 +57,7 @@ def headline_table(results_dir: str | Path = "results", profile: str = PROFILE) 
 
 def results_block(results_dir: str | Path = "results", profile: str = PROFILE) -> str:
     """The Markdown between :data:`BEGIN` and :data:`END` (markers included)."""
-    from hmlib.tables import to_markdown
+    from hmlib.tables import RATIO_MIN_PAPER, to_markdown
 
     table = headline_table(results_dir, profile)
     head = ("| task | method | robots | iteration | seeds | ours, stochastic | paper | ours / paper | "
@@ -66,7 +66,9 @@ def results_block(results_dir: str | Path = "results", profile: str = PROFILE) -
     lines = [BEGIN, "", f"Profile `{profile}` (the paper's iteration, one seed unless `seeds` says more), each "
              "task's default robot set; mean return over the 15 training bodies (zero-shot: the frozen "
              "policy on the 10 unseen bodies at that training iteration, mean over the seeds whose zero-shot "
-             "curve has it); `paper`: the paper's curve at the same iteration (hmlib/data/paper_curves.csv).", "", head,
+             "curve has it); `paper`: the paper's curve at the same iteration (hmlib/data/paper_curves.csv); "
+             f"`ours / paper` is left empty where that curve is below {RATIO_MIN_PAPER} (notebook 01 "
+             "compares the gains since iteration 0 there).", "", head,
              "|" + "|".join("---" for _ in range(11)) + "|", *body]
     if not body:
         lines.append("| (no run of this profile has reached iteration 50 yet) |" + " |" * 10)

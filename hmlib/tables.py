@@ -148,6 +148,12 @@ def final_returns_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> 
     return _order(pd.DataFrame(rows))
 
 
+RATIO_MIN_PAPER = 0.5
+"""Below this value of the paper's curve (Carrier-v0 and Catcher-v0 in the first 100 iterations,
+whose returns sit near or below zero) a ratio ours / paper means nothing: tables leave it empty and
+compare the gains since iteration 0 instead."""
+
+
 def at_iterations_table(df: pd.DataFrame, iterations: Sequence[int] = (50, 100),
                         paper: pd.DataFrame | None = None) -> pd.DataFrame:
     """Ours against the paper at fixed training iterations (comparable per iteration at the cpu and
@@ -157,26 +163,33 @@ def at_iterations_table(df: pd.DataFrame, iterations: Sequence[int] = (50, 100),
     ``df``: train rows. Columns: task, method, robots, iteration, seeds (how many reached it),
     ours (deterministic, mean over those seeds), ours_std, ours_stoch (the paper's protocol),
     ours_stoch_std, paper (its curve there, linearly interpolated between digitised points),
-    stoch_vs_paper (ours_stoch / paper)."""
+    stoch_vs_paper (ours_stoch / paper; empty where the paper's curve is below
+    :data:`RATIO_MIN_PAPER`), stoch_gain (ours_stoch minus the same seeds' stochastic return at
+    iteration 0) and paper_gain (the paper's curve there minus at 0): how far each has learnt,
+    whatever the task's return scale."""
     det, sto = per_seed_curves(df, "deterministic"), per_seed_curves(df, "stochastic")
     if paper is None:
         paper = load_paper_curves("train")
     cols = ["task", "method", "robots", "iteration", "seeds", "ours", "ours_std", "ours_stoch",
-            "ours_stoch_std", "paper", "stoch_vs_paper"]
+            "ours_stoch_std", "paper", "stoch_vs_paper", "stoch_gain", "paper_gain"]
     rows = []
     for (task, method, robots), c in det.groupby(["task", "method", "robots"], sort=False):
         cs = sto[(sto["task"] == task) & (sto["method"] == method) & (sto["robots"] == robots)]
+        start = cs[cs["iteration"] == 0].set_index("seed")["mean_return"]
         p = paper[(paper["task"] == task) & (paper["method"] == method)]
+        p0 = paper_at(p, 0)
         for it in iterations:
-            at, s_at = c[c["iteration"] == it]["mean_return"], cs[cs["iteration"] == it]["mean_return"]
+            at, s_at = c[c["iteration"] == it]["mean_return"], cs[cs["iteration"] == it]
             if at.empty:
                 continue
             pv = paper_at(p, it)
-            s_mean = float(s_at.mean()) if len(s_at) else math.nan
+            s_mean = float(s_at["mean_return"].mean()) if len(s_at) else math.nan
+            gains = [v - start[sd] for sd, v in zip(s_at["seed"], s_at["mean_return"]) if sd in start.index]
             rows.append(dict(task=task, method=method, robots=robots, iteration=int(it), seeds=int(len(at)),
                              ours=float(at.mean()), ours_std=_std(at), ours_stoch=s_mean,
-                             ours_stoch_std=_std(s_at) if len(s_at) else math.nan, paper=pv,
-                             stoch_vs_paper=s_mean / pv if pv and not math.isnan(pv) else math.nan))
+                             ours_stoch_std=_std(s_at["mean_return"]) if len(s_at) else math.nan, paper=pv,
+                             stoch_vs_paper=s_mean / pv if pv >= RATIO_MIN_PAPER else math.nan,
+                             stoch_gain=float(np.mean(gains)) if gains else math.nan, paper_gain=pv - p0))
     if not rows:
         return pd.DataFrame(columns=cols)
     return _order(pd.DataFrame(rows, columns=cols))
@@ -244,12 +257,15 @@ def training_tables(train: pd.DataFrame) -> dict[str, pd.DataFrame]:
             "table_train_at_iterations": at_iterations_table(train, EVAL_ITERATIONS)}
 
 
-def pace_sentences(at_iterations: pd.DataFrame, min_paper: float = 0.5) -> list[str]:
+def pace_sentences(at_iterations: pd.DataFrame, min_paper: float = RATIO_MIN_PAPER,
+                   flat: float = 0.2) -> list[str]:
     """One sentence per (task, method, robots) of :func:`at_iterations_table`: at the last
     iteration its runs reached, ours (stochastic, the paper's protocol) against the paper's curve,
     and whether that is like the paper (ratio >= 0.9), a little slower (0.75-0.9), slower (0.5-0.75)
-    or far slower (under half: worth finding out why). Where the paper's curve is below ``min_paper`` there, a ratio means
-    nothing and the sentence gives the two values only."""
+    or far slower (under half: worth finding out why), then the gains since iteration 0
+    (``stoch_gain``, ``paper_gain``; early on they say more, the paper's first digitised point not
+    being an untrained policy's). Where the paper's curve is below ``min_paper`` a ratio means
+    nothing: the sentence compares the gains alone; a gain within ``flat`` of zero counts as flat."""
     out = []
     for (task, method, robots), t in at_iterations.groupby(["task", "method", "robots"], sort=False):
         r = t.sort_values("iteration").iloc[-1]
@@ -260,13 +276,29 @@ def pace_sentences(at_iterations: pd.DataFrame, min_paper: float = 0.5) -> list[
         if math.isnan(ours) or math.isnan(paper):
             out.append(head + " (no comparison: a value is missing).")
         elif paper < min_paper:
-            out.append(head + "; the paper's curve is still near or below zero there, so no ratio.")
+            gain, p_gain = float(r.get("stoch_gain", math.nan)), float(r.get("paper_gain", math.nan))
+            if math.isnan(gain) or math.isnan(p_gain):
+                out.append(head + "; the paper's curve is still near or below zero there, so no ratio.")
+                continue
+            if abs(gain) <= flat and abs(p_gain) <= flat:
+                pace = "both flat so far, like the paper"
+            elif abs(gain) <= flat and p_gain < -flat:
+                pace = "ours flat, the paper's fell"
+            elif gain >= p_gain:
+                pace = "ours has gained as much as the paper's or more"
+            else:
+                pace = "ours has gained less than the paper's"
+            out.append(head + f"; the paper's curve is near or below zero there, so no ratio: since iteration 0 "
+                              f"ours gained {gain:+.2f}, the paper's {p_gain:+.2f} ({pace}).")
         else:
             ratio = ours / paper
             pace = ("like the paper or faster" if ratio >= 0.9 else "a little slower than the paper" if ratio >= 0.75
                     else "slower than the paper" if ratio >= 0.5
                     else "far slower than the paper (under half: worth finding out why)")
-            out.append(head + f" ({ratio:.0%}): {pace}.")
+            gain, p_gain = float(r.get("stoch_gain", math.nan)), float(r.get("paper_gain", math.nan))
+            since = "" if math.isnan(gain) or math.isnan(p_gain) else \
+                f" Since iteration 0 ours gained {gain:+.2f}, the paper's {p_gain:+.2f}."
+            out.append(head + f" ({ratio:.0%}): {pace}.{since}")
     return out
 
 

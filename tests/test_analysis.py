@@ -2,6 +2,7 @@
 hmlib.figures (plots) and hmlib.sim.render, against the fixture results."""
 from __future__ import annotations
 
+import math
 import shutil
 from pathlib import Path
 
@@ -271,6 +272,27 @@ def test_at_iterations_table_per_seed_reached_and_paper_interpolated():
     assert t.loc[50, "paper"] == pytest.approx(6.01, abs=0.01)   # the paper's Walker-v0 HM-D curve at 50
     assert t.loc[50, "stoch_vs_paper"] == pytest.approx(t.loc[50, "ours_stoch"] / t.loc[50, "paper"])
     assert T.at_iterations_table(df, (500,)).empty
+
+
+def test_at_iterations_table_gains_since_iteration_0_and_no_ratio_near_zero():
+    df = pd.concat([_rows(seed=0, iters=(0, 50), ret=lambda it, b: it / 10 + b),
+                    _rows(seed=1, iters=(0, 50), ret=lambda it, b: it / 5 + b),
+                    _rows("Catcher-v0", "hm-d", 0, iters=(0, 20), ret=lambda it, b: -6.0 + it / 200, robots="hmlib")])
+    df = df.assign(eval_return_stochastic=df["eval_return"])
+    t = T.at_iterations_table(df, (20, 50)).set_index("task")
+    assert t.loc["Walker-v0", "stoch_gain"] == pytest.approx((5.0 + 10.0) / 2)   # per seed from its own iteration 0
+    pc = R.load_paper_curves("train")
+    for task, it in (("Walker-v0", 50), ("Catcher-v0", 20)):
+        p = pc[(pc.task == task) & (pc.method == "hm-d")]
+        assert t.loc[task, "paper_gain"] == pytest.approx(T.paper_at(p, it) - T.paper_at(p, 0))
+    catcher = t.loc["Catcher-v0"]
+    assert catcher["paper"] < T.RATIO_MIN_PAPER and math.isnan(catcher["stoch_vs_paper"])   # no ratio of negatives
+    assert catcher["stoch_gain"] == pytest.approx(0.1)
+    (_, sentence) = T.pace_sentences(t.reset_index())
+    assert "no ratio" in sentence and "ours gained +0.10" in sentence and "%" not in sentence
+    assert "(ours flat, the paper's fell)" in sentence                   # the paper's Catcher HM-D falls first
+    walker = T.pace_sentences(t.reset_index())[0]
+    assert walker.endswith(f"Since iteration 0 ours gained +7.50, the paper's {t.loc['Walker-v0', 'paper_gain']:+.2f}.")
 
 
 def test_zero_shot_table_beside_the_training_return_of_the_same_seeds():

@@ -416,10 +416,15 @@ def test_cli_export_and_evaluate(run, tmp_path, capsys):
 # ----------------------------------------------------------------------------- gallery
 
 
-def test_gallery_gif_from_the_smoke_policies(run, tmp_path):
+def test_gallery_gif_from_the_smoke_policies(run, tmp_path, monkeypatch, capsys):
     from PIL import Image
 
+    import hmlib.params
+
+    monkeypatch.setattr(hmlib.params, "PROJECT_ROOT", tmp_path.resolve())   # tmp_path as the checkout
     gifs = G.make_gallery(run / "results", tmp_path / "fig", "smoke", max_steps=40)
+    printed = capsys.readouterr().out
+    assert "gallery: fig/gallery/Walker-v0_hm-d_seed0_smoke_paper.gif" in printed   # no machine path in a notebook
     names = [g.name for g in gifs]
     assert names == ["Walker-v0_hm-d_seed0-finetune_smoke_paper.gif", "Walker-v0_hm-d_seed0_smoke_paper.gif"]
     for g in gifs:

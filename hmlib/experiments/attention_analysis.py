@@ -168,7 +168,7 @@ def _trained_weights(run: Any, source: str, results_dir: str | Path,
     if source != "policy":
         ck, _ = run.checkpoint(source, "attention")
         return ck["trainer"]["model"], ck["trainer"]["obs_norm"], str(ck.get("precision", "fp32")), int(ck["iteration"])
-    from hmlib.policies import read, start_weights
+    from hmlib.policies import model_state, read
 
     file = policy_path(results_dir, run.prof.name, run.task, run.method, run.seed, False, robots=run.robots)
     if not file.is_file():
@@ -180,14 +180,13 @@ def _trained_weights(run: Any, source: str, results_dir: str | Path,
     trained = str(data.get("precision", "fp32"))
     dataclasses.replace(run.identity, precision=trained).check(dict(data["identity"],
                                                                     bodies=data["train_bodies"].long()), file)
-    if "critic" in data:
-        weights = start_weights(data)
-    elif net == "critic":
+    if "critic" not in data and net == "critic":
         raise ValueError(f"{file} (policy format {data['format']}) holds the actor only: analyse the critic from a "
                          f"training checkpoint (--source latest|best)")
-    else:  # an actor-only file: the critic keeps its initial weights, which the actor's attention never reads
-        weights = {**build_model(run.method, int(data["global_dim"]), run.prof.model_overrides).state_dict(),
-                   **{f"actor.{k}": (v.float() if v.is_floating_point() else v) for k, v in data["actor"].items()}}
+    # an actor-only file: the critic keeps its initial weights, which the actor's attention never reads
+    initial = {} if "critic" in data else build_model(run.method, int(data["global_dim"]),
+                                                      run.prof.model_overrides).state_dict()
+    weights = model_state(data, initial)
     return weights, data["obs_norm"], trained, int(data["iteration"])
 
 

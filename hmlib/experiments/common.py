@@ -178,6 +178,12 @@ def train_identity(task: str, method: str, seed: int, prof: Profile, robots: str
                           robots, device)
 
 
+def run_command(stage: str, task: str, method: str, seed: int, profile: str, robots: str) -> str:
+    """The command line that runs ``stage`` ("train" | "transfer") of a run (for messages)."""
+    return (f"python -m hmlib {stage} --task {task} --method {method} --seed {seed} --profile '{profile}' "
+            f"--robots {robots}")
+
+
 @dataclass
 class TrainedRun:
     """A trained run opened for analysis: its profile, robot set, checkpoint folder and identity."""
@@ -193,8 +199,7 @@ class TrainedRun:
 
     def train_command(self) -> str:
         """The command that trains this run (for messages)."""
-        return (f"python -m hmlib train --task {self.task} --method {self.method} --seed {self.seed} "
-                f"--profile '{self.prof.name}' --robots {self.robots}")
+        return run_command("train", self.task, self.method, self.seed, self.prof.name, self.robots)
 
     def checkpoint(self, source: str, what: str) -> tuple[dict[str, Any], Path]:
         """(payload, path) of the training checkpoint ``<source>.pt``, checked against the run's

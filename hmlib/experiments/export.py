@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from hmlib.config import Profile
-from hmlib.experiments.common import check_source, robot_bodies, validate
+from hmlib.experiments.common import check_source, robot_bodies, run_command, validate
 from hmlib.robots import resolve_robots
 from hmlib.storage import checkpoint_path, load_checkpoint, policy_path, save_checkpoint
 
@@ -30,8 +30,8 @@ def export_policy(task: str, method: str, seed: int = 0, profile: str = "cpu", f
     src = checkpoint_path(checkpoint_dir, prof.name, task, method, seed, robots) / f"{name}.pt"
     if not src.exists():
         stage = "transfer" if finetune else "train"
-        raise ValueError(f"no checkpoint {src} to export: run `python -m hmlib {stage} --task {task} --method "
-                         f"{method} --seed {seed} --profile '{prof.name}' --robots {robots}` first (or pass --checkpoint-dir)")
+        command = run_command(stage, task, method, seed, prof.name, robots)
+        raise ValueError(f"no checkpoint {src} to export: run `{command}` first (or pass --checkpoint-dir)")
     ck = load_checkpoint(src)
     want = dict(kind="finetune" if finetune else "train", task=task, method=method, seed=int(seed), profile=prof.name,
                 robots=robots)

@@ -7,8 +7,8 @@ from typing import Any
 from hmlib.config import Profile
 from hmlib.device import check_device, sim_arch
 from hmlib.experiments.common import (check_source, close_envs, derived_seed, make_vecenv, model_with, robot_bodies,
-                                      run_evaluator, run_profile, seed_everything, setup_threads, train_identity,
-                                      unseen_seeds)
+                                      run_command, run_evaluator, run_profile, seed_everything, setup_threads,
+                                      train_identity, unseen_seeds)
 from hmlib.experiments.export import export_if_missing, export_policy
 from hmlib.experiments.identity import RunIdentity
 from hmlib.experiments.loop import Stage, complete_in_results, ppo_loop, prepare_stage
@@ -101,8 +101,7 @@ def finetune_start(ck: Path, source: str, results_dir: str | Path, prof: Profile
         unseen = robot_bodies(task, "unseen", prof.n_unseen_bodies, robots)
         return from_checkpoint(trained, [b for b in trained["bodies"].numpy()], unseen, exported_from=source)
     file = policy_path(results_dir, prof.name, task, method, seed, False, robots=robots)
-    retrain = (f"run `python -m hmlib train --task {task} --method {method} --seed {seed} --profile '{prof.name}' "
-               f"--robots {robots}` first")
+    retrain = f"run `{run_command('train', task, method, seed, prof.name, robots)}` first"
     if source != "latest" or not file.is_file():
         where = f"{ck} has no complete training checkpoint" + ("" if source != "latest" else
                                                                f" and there is no policy file {file}")
