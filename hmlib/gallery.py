@@ -7,7 +7,8 @@ the four bodies side by side, each panel titled with its split, index and episod
 (deterministic evaluation, the project's protocol, first episode). Made from the policy files
 alone, no training: ``python -m hmlib gallery`` and the gallery cells of notebooks 01 and 02
 (:func:`for_notebook`, :func:`show`) call :func:`make_gallery`, which skips a GIF newer than its policy.
-Each GIF is kept under :data:`MAX_GIF_BYTES` (frame stride doubled until it fits; 32 colours).
+Each GIF is kept under :data:`MAX_GIF_BYTES` (frame stride doubled until it fits; 32 colours); one
+gallery cell embeds at most :data:`MAX_EMBED_BYTES` of them and names the rest (:func:`html`).
 """
 from __future__ import annotations
 
@@ -27,7 +28,8 @@ from hmlib.robots import resolve_robots
 from hmlib.storage import policy_path
 
 GALLERY_DIR = "gallery"
-MAX_GIF_BYTES = 600_000   # embedded (base64) in notebooks 01 and 02: keeps each executed notebook under 5 MB
+MAX_GIF_BYTES = 600_000   # one GIF
+MAX_EMBED_BYTES = 3_300_000  # GIFs embedded (base64, 4/3 larger) by one html(): keeps an executed notebook under 5 MB
 PANEL_SIZE = (2.8, 1.9)   # inches per body panel
 PANEL_DPI = 80
 TEXT_PT = 10.0            # panel titles and header: 10 pt at 80 dpi = 11 px
@@ -164,12 +166,19 @@ def for_notebook(params: Any, finetune: bool, max_steps: int | None = None) -> l
     return gifs
 
 
-def html(paths: Sequence[str | Path], width: int | None = None) -> str:
-    """HTML with every GIF embedded (base64), each under its name: motion in the notebook and its HTML."""
-    parts = []
+def html(paths: Sequence[str | Path], width: int | None = None, budget: int = MAX_EMBED_BYTES) -> str:
+    """HTML with the GIFs embedded (base64), each under its name: motion in the notebook and its HTML.
+    Once ``budget`` bytes of GIFs are embedded, the rest are named with their path, not embedded."""
+    parts, spent = [], 0
     for p in paths:
         p = Path(p)
-        data = base64.b64encode(p.read_bytes()).decode("ascii")
+        raw = p.read_bytes()
+        spent += len(raw)
+        if spent > budget:
+            parts.append(f'<p><code>{p.stem}</code>: not embedded (this gallery passed its '
+                         f'{budget / 1e6:.1f} MB budget): <code>{shown_path(p)}</code></p>')
+            continue
+        data = base64.b64encode(raw).decode("ascii")
         style = f' width="{int(width)}"' if width else ""
         parts.append(f'<figure style="margin:0 0 1em 0"><img src="data:image/gif;base64,{data}"{style} '
                      f'alt="{p.stem}"/><figcaption><code>{p.stem}</code></figcaption></figure>')

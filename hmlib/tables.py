@@ -273,10 +273,10 @@ def pace_sentences(at_iterations: pd.DataFrame, min_paper: float = RATIO_MIN_PAP
         seeds = f"{int(r['seeds'])} seed{'s' if int(r['seeds']) > 1 else ''}"
         head = f"{task} {METHOD_LABELS.get(method, method)} ({robots} robots, {seeds}) at iteration {it}: " \
                f"{ours:.2f} against the paper's {paper:.2f}"
+        gain, p_gain = float(r.get("stoch_gain", math.nan)), float(r.get("paper_gain", math.nan))
         if math.isnan(ours) or math.isnan(paper):
             out.append(head + " (no comparison: a value is missing).")
         elif paper < min_paper:
-            gain, p_gain = float(r.get("stoch_gain", math.nan)), float(r.get("paper_gain", math.nan))
             if math.isnan(gain) or math.isnan(p_gain):
                 out.append(head + "; the paper's curve is still near or below zero there, so no ratio.")
                 continue
@@ -295,7 +295,6 @@ def pace_sentences(at_iterations: pd.DataFrame, min_paper: float = RATIO_MIN_PAP
             pace = ("like the paper or faster" if ratio >= 0.9 else "a little slower than the paper" if ratio >= 0.75
                     else "slower than the paper" if ratio >= 0.5
                     else "far slower than the paper (under half: worth finding out why)")
-            gain, p_gain = float(r.get("stoch_gain", math.nan)), float(r.get("paper_gain", math.nan))
             since = "" if math.isnan(gain) or math.isnan(p_gain) else \
                 f" Since iteration 0 ours gained {gain:+.2f}, the paper's {p_gain:+.2f}."
             out.append(head + f" ({ratio:.0%}): {pace}.{since}")

@@ -214,6 +214,7 @@ def test_the_committed_executed_notebooks_run_their_sources_and_name_no_machine_
     assert _code_cells(out) == _code_cells(src), f"{executed.name} was executed from other code: run make figures"
     for path in (executed, executed.with_suffix(".html")):
         if path.is_file():
+            assert path.stat().st_size < 5_000_000, f"{path.name} is over 5 MB (its gallery embeds too much)"
             text = path.read_text(encoding="utf-8")
             for prefix in ("/work/", "/home/", "/root/", "/tmp/", "/Users/"):
                 assert prefix not in text, f"{path.name} names a machine path ({prefix}...)"

@@ -438,6 +438,8 @@ def test_gallery_gif_from_the_smoke_policies(run, tmp_path, monkeypatch, capsys)
     assert gifs[0].stat().st_mtime_ns == mtime  # newer than its policy: kept
     page = G.html(gifs[:1])
     assert page.count("data:image/gif;base64,") == 1
+    page = G.html(gifs, budget=gifs[0].stat().st_size)       # the second GIF passes the budget: named only
+    assert page.count("data:image/gif;base64,") == 1 and f"<code>{gifs[1].stem}</code>: not embedded" in page
 
 
 def test_gallery_frames_name_the_run_in_11px_text_at_one_zoom(run, tmp_path):
