@@ -11,6 +11,10 @@ this project so far).
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import torch
 
 DEVICES: tuple[str, ...] = ("cpu", "cuda")
 
@@ -38,7 +42,7 @@ def sim_arch(device: str) -> str:
     return check_device(device, require_available=False)
 
 
-def torch_device(device: str) -> "torch.device":  # noqa: F821
+def torch_device(device: str) -> torch.device:
     """The torch device of ``device``."""
     import torch
 

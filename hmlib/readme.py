@@ -6,7 +6,8 @@ measured costs, made from ``hmlib/data/measured_cost.csv``.
 :data:`COSTS_END` with :func:`costs_block`; ``--check`` only says whether they are up to date
 (exit 1 when not). The block is the ``cpu`` profile on each task's default robot set: mean
 return over the training bodies at training iterations 50 and 100, both evaluation protocols,
-against the paper's curve at the same iteration, and the zero-shot return on the unseen bodies.
+against the paper's curve at the same iteration, and the zero-shot return on the unseen bodies;
+then how far every run of the profile has gone (:func:`progress_table`).
 """
 from __future__ import annotations
 
@@ -55,6 +56,28 @@ def headline_table(results_dir: str | Path = "results", profile: str = PROFILE) 
     return pd.DataFrame(out, columns=cols)
 
 
+def progress_table(results_dir: str | Path = "results", profile: str = PROFILE) -> pd.DataFrame:
+    """Which runs of ``profile`` on each task's default robot set exist and how far they went: one
+    row per task, one column per method (columns: task, robots, then :data:`hmlib.METHODS`); a cell
+    names, per seed, the last evaluated training iteration ("s0 100") and, after a ";", that of
+    the seed's fine-tuning ("fine-tuned s0 30"); "-" where there is no row."""
+    from hmlib import results as R
+    from hmlib.robots import resolve_robots
+
+    reached: dict[tuple[str, str], list[str]] = {}
+    for kind, prefix in (("train", ""), ("transfer", "fine-tuned ")):
+        df = R.read_results(results_dir, kind, TASKS, METHODS, None, profile, "default")
+        if kind == "transfer":
+            df = df[df["phase"] == "finetune"]
+        last = df.groupby(["task", "method", "seed"])["iteration"].max()
+        for (task, method), seeds in last.groupby(level=[0, 1]):
+            cell = ", ".join(f"s{seed} {int(it)}" for (_, _, seed), it in seeds.items())
+            reached.setdefault((task, method), []).append(prefix + cell)
+    rows = [dict(task=task, robots=resolve_robots(task, "default"),
+                 **{m: "; ".join(reached.get((task, m), [])) or "-" for m in METHODS}) for task in TASKS]
+    return pd.DataFrame(rows, columns=["task", "robots", *METHODS])
+
+
 def results_block(results_dir: str | Path = "results", profile: str = PROFILE) -> str:
     """The Markdown between :data:`BEGIN` and :data:`END` (markers included)."""
     from hmlib.tables import RATIO_MIN_PAPER, to_markdown
@@ -72,6 +95,9 @@ def results_block(results_dir: str | Path = "results", profile: str = PROFILE) -
              "|" + "|".join("---" for _ in range(11)) + "|", *body]
     if not body:
         lines.append("| (no run of this profile has reached iteration 50 yet) |" + " |" * 10)
+    lines += ["", f"How far each `{profile}` run has gone: per seed, the last evaluated training iteration "
+              "(`s0 100`) and that of its fine-tuning on the unseen bodies; `-`: not run yet.", "",
+              to_markdown(progress_table(results_dir, profile))]
     return "\n".join(lines + ["", END])
 
 

@@ -321,7 +321,6 @@ def test_a_policys_fp32_and_bf16_actions_stay_close():
     from pathlib import Path
 
     from hmlib import policies
-    from hmlib.ppo import cell_masks
 
     path = Path(__file__).resolve().parents[1] / "results/policies/cpu/paper/Walker-v0/hm-d/seed0.pt"
     if not path.is_file():

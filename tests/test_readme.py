@@ -44,3 +44,22 @@ def test_the_results_block_comes_from_the_rows(tmp_path):
     table = readme.headline_table(ROOT / "results")
     row = table[(table["task"] == "Walker-v0") & (table["method"] == "hm-d") & (table["iteration"] == 100)]
     assert len(row) == 1 and row["ratio"].iloc[0] == pytest.approx(row["stochastic"].iloc[0] / row["paper"].iloc[0])
+
+
+def test_the_progress_table_names_each_seeds_last_iteration_of_the_profile(tmp_path):
+    import pandas as pd
+
+    for kind, seed, upto in (("train", 0, 20), ("train", 1, 10), ("transfer", 0, 10)):
+        rows = pd.read_csv(ROOT / "results" / kind / "Walker-v0" / "hm-d" / f"seed{seed}.csv")
+        rows = rows[rows["iteration"] <= upto]
+        out = tmp_path / kind / "Walker-v0" / "hm-d" / f"seed{seed}.csv"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        rows.to_csv(out, index=False)
+    table = readme.progress_table(tmp_path).set_index("task")
+    assert table.loc["Walker-v0", "hm-d"] == "s0 20, s1 10; fine-tuned s0 10"
+    assert table.loc["Walker-v0", "robots"] == "paper"
+    assert (table.drop(index="Walker-v0")[["hm-d", "hm-n", "metamorph", "amorpheus"]] == "-").all().all()
+    assert table.loc["Walker-v0", "metamorph"] == "-"
+    assert "| Walker-v0 | paper | s0 20, s1 10; fine-tuned s0 10 |" in readme.results_block(tmp_path)
+    # the transfer file's quick rows are of our generated robots, not Walker-v0's default (the paper's)
+    assert readme.progress_table(tmp_path, profile="quick").loc[0, "hm-d"] == "-"

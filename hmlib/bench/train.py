@@ -81,8 +81,6 @@ def _first_steps(ro: Any, t: int) -> Any:
 def run(args: argparse.Namespace) -> int:
     import os
 
-    import torch
-
     from hmlib.device import check_device
     from hmlib.ppo import set_threads
     from hmlib.precision import measurable, resolve

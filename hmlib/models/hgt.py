@@ -156,8 +156,7 @@ class HGTLayer(nn.Module):
         rows included) -> ([N', d], attention [B, h, C, C] or None). A stack of layers keeps its
         residual stream in this order, so only K|V|Q and the aggregate change order per layer."""
         b, c = g.types.shape
-        d = x.shape[-1]
-        h, dk, n_slots, n_ctx = self.h, self.dk, self.nbr.shape[1], self.n_ctx
+        h, dk, n_slots = self.h, self.dk, self.nbr.shape[1]
         kvq_sorted = self._kvq(x.split(groups.counts, 0))
         kvq = unsort(kvq_sorted, groups).view(b, c, 3, h, dk)
         kh, vh, qh = kvq.permute(2, 0, 3, 1, 4).contiguous().unbind(0)      # [B, h, C, dk] each

@@ -252,7 +252,7 @@ class _Builder:
         # per cell: corner points TL, TR, BL, BR and side edges top, bot, left, right (-1 = unset)
         pt = -np.ones((n, 4), dtype=np.int64)
         ed = -np.ones((n, 4), dtype=np.int64)
-        cTL, cTR, cBL, cBR = 0, 1, 2, 3
+        cTR, cBL, cBR = 1, 2, 3                 # corner TL is column 0
         eT, eB, eL, eR = 0, 1, 2, 3
         for y in range(h):
             for x in range(w):

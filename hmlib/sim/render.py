@@ -377,11 +377,9 @@ def text_strip(texts: Sequence[str], width: int, height: int = 24, dpi: int = 80
 
 def has_ffmpeg() -> bool:
     """Whether imageio can write MP4 (the optional ``imageio-ffmpeg`` package is installed)."""
-    try:
-        import imageio_ffmpeg  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    import importlib.util
+
+    return importlib.util.find_spec("imageio_ffmpeg") is not None
 
 
 def save_mp4(frames: Sequence[np.ndarray], path: str | Path, fps: float = 25.0) -> Path | None:
