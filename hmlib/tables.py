@@ -265,7 +265,9 @@ def pace_sentences(at_iterations: pd.DataFrame, min_paper: float = RATIO_MIN_PAP
     or far slower (under half: worth finding out why), then the gains since iteration 0
     (``stoch_gain``, ``paper_gain``; early on they say more, the paper's first digitised point not
     being an untrained policy's). Where the paper's curve is below ``min_paper`` a ratio means
-    nothing: the sentence compares the gains alone; a gain within ``flat`` of zero counts as flat."""
+    nothing: the sentence compares the gains alone; a gain within ``flat`` of zero counts as flat.
+    Where the ratio is under 0.9 but the paper's curve starts more than ``flat`` higher at
+    iteration 0 and ours has gained as much or more, the sentence says that instead of a pace."""
     out = []
     for (task, method, robots), t in at_iterations.groupby(["task", "method", "robots"], sort=False):
         r = t.sort_values("iteration").iloc[-1]
@@ -292,6 +294,12 @@ def pace_sentences(at_iterations: pd.DataFrame, min_paper: float = RATIO_MIN_PAP
                               f"ours gained {gain:+.2f}, the paper's {p_gain:+.2f} ({pace}).")
         else:
             ratio = ours / paper
+            start_gap = (paper - p_gain) - (ours - gain)           # the paper's iteration-0 point minus ours
+            if ratio < 0.9 and gain >= p_gain and start_gap > flat:
+                out.append(head + f" ({ratio:.0%}): below the paper's curve, which starts {start_gap:.2f} higher "
+                                  f"(where the curves start: docs/fidelity.md), but since iteration 0 ours gained "
+                                  f"{gain:+.2f}, the paper's {p_gain:+.2f}: as much as the paper's or more.")
+                continue
             pace = ("like the paper or faster" if ratio >= 0.9 else "a little slower than the paper" if ratio >= 0.75
                     else "slower than the paper" if ratio >= 0.5
                     else "far slower than the paper (under half: worth finding out why)")

@@ -606,6 +606,18 @@ def test_pace_sentences_compare_the_last_iteration_with_the_paper():
     assert "(25%): far slower than the paper" in pusher
 
 
+def test_a_pace_sentence_names_a_lower_start_when_the_gains_say_ours_learns_as_fast():
+    t = pd.DataFrame([dict(task="UpStepper-v0", method="hm-d", robots="hmlib", iteration=10, seeds=1,
+                           ours_stoch=-0.18, paper=0.92, stoch_gain=0.90, paper_gain=-0.03),
+                      dict(task="Walker-v0", method="metamorph", robots="paper", iteration=50, seeds=1,
+                           ours_stoch=1.98, paper=4.07, stoch_gain=2.12, paper_gain=4.24)])
+    upstepper, walker = T.pace_sentences(t)
+    assert "(-20%): below the paper's curve, which starts 2.03 higher" in upstepper
+    assert "ours gained +0.90, the paper's -0.03: as much as the paper's or more." in upstepper
+    assert "far slower" not in upstepper
+    assert "(49%): far slower than the paper" in walker              # it gained less: the pace stands
+
+
 def test_a_method_gets_one_legend_entry_across_panels_and_robot_sets():
     walker = _rows("Walker-v0", "hm-d", 0, iters=(0, 1, 2))                       # a line (paper robots)
     upstep = _rows("UpStepper-v0", "hm-d", 0, iters=(0,), robots="hmlib")        # one point (generated robots)
