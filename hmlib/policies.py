@@ -433,6 +433,15 @@ def body_strings(body: np.ndarray) -> str:
 # ----------------------------------------------------------------------------- evaluation
 
 
+def catcher_eval_offsets(episodes: int) -> np.ndarray:
+    """The Catcher-v0 package offsets of evaluation episodes 0..episodes-1 (episode j: Evogym's draw
+    from ``Random(EVAL_SEED + j)``): [episodes, 2] int64 (ox, oy)."""
+    from hmlib.sim.env import draw_catcher_offsets
+
+    return np.array([draw_catcher_offsets(random.Random(EVAL_SEED + j)) for j in range(int(episodes))],
+                    dtype=np.int64).reshape(-1, 2)
+
+
 def make_evaluator(task: str, bodies: Sequence[np.ndarray], episodes: int = 1, max_steps: int | None = None,
                    threads: int | None = None, device: str = "cpu") -> Any:
     """The project's evaluation (:class:`hmlib.ppo.Evaluator`) of ``bodies``: one VecEnv with
@@ -440,14 +449,12 @@ def make_evaluator(task: str, bodies: Sequence[np.ndarray], episodes: int = 1, m
     body gets the package offsets drawn like Evogym from ``Random(EVAL_SEED + j)``."""
     from hmlib.ppo import Evaluator
     from hmlib.sim import VecEnv
-    from hmlib.sim.env import draw_catcher_offsets
 
     k = int(episodes)
     env = VecEnv(task, list(bodies), copies=k, seed=EVAL_SEED, arch=sim_arch(device), threads=threads)
     options = None
     if task == "Catcher-v0":
-        offsets = np.array([draw_catcher_offsets(random.Random(EVAL_SEED + j)) for j in range(k)], dtype=np.int64)
-        options = {"catcher_offsets": np.tile(offsets, (len(bodies), 1))}  # env e = body e // k, episode e % k
+        options = {"catcher_offsets": np.tile(catcher_eval_offsets(k), (len(bodies), 1))}  # env e = body e // k, episode e % k
     return Evaluator(env, list(bodies), episodes=k, seed=EVAL_SEED, max_steps=max_steps, reset_options=options)
 
 

@@ -9,7 +9,7 @@ import pytest
 from hmlib.bench import untrained
 from hmlib.cli import main
 from hmlib.morphology import similarity_matrix
-from hmlib.policies import read_bodies
+from hmlib.policies import catcher_eval_offsets, read_bodies
 from hmlib.robots import load_robot_set
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,7 +45,7 @@ def test_catcher_offsets_are_the_evaluations_or_evogyms_whole_range():
     from hmlib.policies import EVAL_SEED
     from hmlib.sim.env import draw_catcher_offsets
 
-    fixed = untrained.eval_offsets(2)
+    fixed = catcher_eval_offsets(2)
     assert fixed.tolist() == [list(draw_catcher_offsets(random.Random(EVAL_SEED + j))) for j in range(2)]
     grid = untrained.offset_grid()
     assert grid.shape == (66, 2) and len({tuple(o) for o in grid.tolist()}) == 66
@@ -79,7 +79,7 @@ def test_the_command_prints_a_line_per_body_and_the_summary_last(tmp_path, capsy
     out = json.loads(lines[-1])
     assert lines[0].startswith("body  0 33333 33333 33033 33033 33033: mean return")
     assert out["catcher_offsets"] == "eval" and out["episodes"] == 2 and out["n_bodies"] == 1
-    assert sorted(out["offsets"]) == sorted(f"{ox},{oy}" for ox, oy in untrained.eval_offsets(2).tolist())
+    assert sorted(out["offsets"]) == sorted(f"{ox},{oy}" for ox, oy in catcher_eval_offsets(2).tolist())
     assert out["mean_return"] == pytest.approx(np.mean(list(out["offsets"].values())), abs=1e-3)
 
 

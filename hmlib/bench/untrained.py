@@ -8,7 +8,7 @@ protocol; ``--std 0``: the mean action, the deterministic one). No model is invo
 separates what a body set and an evaluation give at iteration 0 from what learning gives.
 
 Catcher-v0 ``--catcher-offsets``: ``eval``, the fixed package offsets of the runs' evaluation
-(episode j of every body: Evogym's draw from ``Random(EVAL_SEED + j)``, hmlib/policies.py);
+(``hmlib.policies.catcher_eval_offsets``: episode j of every body draws from ``Random(EVAL_SEED + j)``);
 ``random``, Evogym's draw at every reset; ``grid``, every offset of Evogym's range once per body
 (``--episodes`` ignored; the JSON adds the mean return per offset).
 
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import random
 from typing import Any, Sequence
 
 import numpy as np
@@ -50,14 +49,6 @@ def offset_grid() -> np.ndarray:
 
     return np.array([(ox, oy) for ox in range(CATCHER_OX[0], CATCHER_OX[1] + 1)
                      for oy in range(CATCHER_OY[0], CATCHER_OY[1] + 1)], dtype=np.int64)
-
-
-def eval_offsets(episodes: int) -> np.ndarray:
-    """The fixed Catcher-v0 offsets of the runs' evaluation episodes 0..episodes-1: [episodes, 2]."""
-    from hmlib.policies import EVAL_SEED
-    from hmlib.sim.env import draw_catcher_offsets
-
-    return np.array([draw_catcher_offsets(random.Random(EVAL_SEED + j)) for j in range(episodes)], dtype=np.int64)
 
 
 def noise_returns(task: str, bodies: Sequence[np.ndarray], episodes: int = 8, std: float = 0.9, seed: int = 0,
@@ -118,7 +109,9 @@ def run(args: argparse.Namespace) -> int:
         bodies, source = _bodies(args)
         offsets, episodes = None, args.episodes
         if args.task == "Catcher-v0" and args.catcher_offsets != "random":
-            offsets = offset_grid() if args.catcher_offsets == "grid" else eval_offsets(args.episodes)
+            from hmlib.policies import catcher_eval_offsets
+
+            offsets = offset_grid() if args.catcher_offsets == "grid" else catcher_eval_offsets(args.episodes)
             episodes = len(offsets)
         ret, early = noise_returns(args.task, bodies, episodes, args.std, args.seed, offsets, args.threads)
     except ValueError as exc:
