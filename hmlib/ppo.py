@@ -671,7 +671,9 @@ class Evaluator:
     docs/deviations.md, evaluation), the noise drawn from a torch.Generator seeded with
     :meth:`stochastic_seed` (``seed + iteration``): repeatable, and the training RNG is not touched;
     an explicit ``generator`` is used instead when given (it wins over ``iteration``).
-    After each call ``episode_lengths`` [n_bodies, episodes] holds the steps each episode lasted.
+    After each call ``episode_lengths`` [n_bodies, episodes] holds the steps each episode lasted and
+    ``terminated`` [n_bodies, episodes] whether the task ended it before its time limit.
+    :meth:`play` runs the same episodes with any action function (e.g. noise, hmlib/bench/untrained.py).
     ``observer(t, live)`` is called after the reset (t = 0) and after every step t (``live`` [E]
     bool: the env's state is still that episode's; ended envs have been auto-reset), e.g. to record
     positions.
@@ -689,6 +691,7 @@ class Evaluator:
         self.max_steps = limit if max_steps is None else min(int(max_steps), limit)
         self.reset_options = reset_options
         self.episode_lengths = np.zeros((len(self.bodies), self.episodes), dtype=np.int64)
+        self.terminated = np.zeros((len(self.bodies), self.episodes), dtype=bool)
 
     def stochastic_seed(self, iteration: int) -> int:
         """Seed of the action noise of the stochastic evaluation at ``iteration``."""
@@ -708,34 +711,52 @@ class Evaluator:
         if stochastic:
             gen = generator if generator is not None else \
                 torch.Generator(device=device).manual_seed(self.stochastic_seed(iteration))
-        obs = self.env.reset(seed=self.seed, **(self.reset_options or {}))
-        E = self.env.num_envs
-        ret = np.zeros(E)
-        steps = np.zeros(E, dtype=np.int64)
-        active = np.ones(E, dtype=bool)
-        if observer is not None:
-            observer(0, active.copy())
-        for t in range(self.max_steps):
+
+        def act(obs: Any) -> np.ndarray:
             n, g = obs_norm.normalize(obs.nodes, obs.globals, self.cell_mask, self.body_index, com=obs.com)
             if gen is not None:
                 action = sampled_action(model, n.to(device), g.to(device), graph, gen)
             else:
                 action = deterministic_action(model, n.to(device), g.to(device), graph)
-            obs, reward, terminated, truncated, _info = self.env.step(action.cpu().numpy().astype(np.float64))
+            return action.cpu().numpy().astype(np.float64)
+
+        return self.play(act, observer)
+
+    def play(self, act: Callable[[Any], np.ndarray],
+             observer: Callable[[int, np.ndarray], None] | None = None) -> np.ndarray:
+        """Plays one episode per env from the evaluation's reset with actions ``act(obs)`` -> [E, 25]
+        (obs: the env's batched observation); returns per-episode returns [n_bodies, episodes]
+        (float64) and sets ``episode_lengths`` and ``terminated`` [n_bodies, episodes] (the task
+        ended the episode before its time limit: a failure such as flipping over, or the goal)."""
+        obs = self.env.reset(seed=self.seed, **(self.reset_options or {}))
+        E = self.env.num_envs
+        ret = np.zeros(E)
+        steps = np.zeros(E, dtype=np.int64)
+        ended = np.zeros(E, dtype=bool)
+        active = np.ones(E, dtype=bool)
+        if observer is not None:
+            observer(0, active.copy())
+        for t in range(self.max_steps):
+            obs, reward, terminated, truncated, _info = self.env.step(act(obs))
+            terminated = np.asarray(terminated, dtype=bool)
             ret += np.where(active, np.asarray(reward, dtype=np.float64), 0.0)
             steps += active
-            active &= ~(np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool))
+            ended |= active & terminated
+            active &= ~(terminated | np.asarray(truncated, dtype=bool))
             if observer is not None:
                 observer(t + 1, active.copy())
             if not active.any():
                 break
         out = np.zeros((len(self.bodies), self.episodes))
         lengths = np.zeros((len(self.bodies), self.episodes), dtype=np.int64)
+        early = np.zeros((len(self.bodies), self.episodes), dtype=bool)
         count = np.zeros(len(self.bodies), dtype=np.int64)
         for e in range(E):
             b = self.body_index[e]
             out[b, count[b]] = ret[e]
             lengths[b, count[b]] = steps[e]
+            early[b, count[b]] = ended[e]
             count[b] += 1
         self.episode_lengths = lengths
+        self.terminated = early
         return out

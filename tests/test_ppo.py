@@ -511,3 +511,42 @@ def test_trainer_and_evaluator_give_empty_cells_the_normalised_com():
     with pytest.raises(ValueError, match="empty_inputs='zero'"):
         PPOTrainer(env, model, EMPTY_BODIES, PPOConfig(n_envs=1, n_steps=3), obs_norm=trainer.obs_norm)
     env.close()
+
+
+class _ScriptedEnv:
+    """Four envs, bodies 0, 1, 0, 1 (two episodes each); reward e + 1 per step; env 3 terminates
+    at its step 2, the others run to the time limit of 4 steps."""
+    body_index = np.array([0, 1, 0, 1])
+    num_envs = 4
+    max_episode_steps = 4
+
+    def reset(self, seed=None, **options):
+        self.t, self.seen = 0, []
+        return "obs0"
+
+    def step(self, actions):
+        assert actions.shape == (4, 25)
+        self.seen.append(actions[:, 0].copy())
+        self.t += 1
+        terminated = np.array([False, False, False, self.t == 2])
+        truncated = np.full(4, self.t >= self.max_episode_steps) & ~terminated
+        return f"obs{self.t}", np.arange(1.0, 5.0), terminated, truncated, {}
+
+
+def test_evaluator_play_runs_any_action_function_per_body_and_episode():
+    from hmlib.ppo import Evaluator
+
+    env = _ScriptedEnv()
+    ev = Evaluator(env, EMPTY_BODIES, episodes=2)
+    obs_seen = []
+
+    def act(obs):
+        obs_seen.append(obs)
+        return np.full((4, 25), float(len(obs_seen)))
+
+    returns = ev.play(act)                                             # [n_bodies, episodes]
+    assert obs_seen == ["obs0", "obs1", "obs2", "obs3"]                # each step's action sees the last obs
+    np.testing.assert_array_equal(env.seen[-1], np.full(4, 4.0))
+    np.testing.assert_array_equal(returns, [[1 * 4, 3 * 4], [2 * 4, 4 * 2]])
+    np.testing.assert_array_equal(ev.episode_lengths, [[4, 4], [4, 2]])
+    np.testing.assert_array_equal(ev.terminated, [[False, False], [False, True]])

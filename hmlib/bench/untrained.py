@@ -57,6 +57,7 @@ def noise_returns(task: str, bodies: Sequence[np.ndarray], episodes: int = 8, st
     (returns [n_bodies, episodes] float64, ended_early [n_bodies, episodes] bool). ``offsets``
     [episodes, 2] fixes the Catcher-v0 package offset of episode j of every body (None: Evogym's
     random draw, seeded by ``seed``)."""
+    from hmlib.ppo import Evaluator
     from hmlib.sim import VecEnv
 
     if episodes < 1:
@@ -64,30 +65,23 @@ def noise_returns(task: str, bodies: Sequence[np.ndarray], episodes: int = 8, st
     if std < 0:
         raise ValueError(f"std must be >= 0, got {std}")
     n = len(bodies)
-    options = {}
+    options = None
     if offsets is not None:
         if task != "Catcher-v0":
             raise ValueError(f"package offsets apply to Catcher-v0 only, not {task}")
         offsets = np.asarray(offsets, dtype=np.int64)
         if offsets.shape != (episodes, 2):
             raise ValueError(f"offsets must be [episodes={episodes}, 2], got {list(offsets.shape)}")
-        options["catcher_offsets"] = np.tile(offsets, (n, 1))      # env e = body e // episodes, episode e % episodes
+        options = {"catcher_offsets": np.tile(offsets, (n, 1))}     # env e = body e // episodes, episode e % episodes
     env = VecEnv(task, list(bodies), copies=episodes, seed=seed, threads=threads)
-    env.reset(seed=seed, **options)
+    evaluator = Evaluator(env, list(bodies), episodes=episodes, seed=seed, reset_options=options)
     rng = np.random.default_rng(seed)
-    E = env.num_envs
-    ret = np.zeros(E)
-    early = np.zeros(E, dtype=bool)
-    active = np.ones(E, dtype=bool)
-    for _ in range(env.max_episode_steps):
-        noise = rng.standard_normal((E, 25))                         # drawn every step, std 0 included
-        _obs, reward, terminated, truncated, _info = env.step(std * noise)
-        ret += np.where(active, reward, 0.0)
-        early |= active & np.asarray(terminated, dtype=bool)
-        active &= ~(np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool))
-        if not active.any():
-            break
-    return ret.reshape(n, episodes), early.reshape(n, episodes)
+
+    def noise(_obs: Any) -> np.ndarray:                              # drawn every step, std 0 included
+        return std * rng.standard_normal((env.num_envs, 25))
+
+    returns = evaluator.play(noise)
+    return returns, evaluator.terminated
 
 
 def _bodies(args: argparse.Namespace) -> tuple[list[np.ndarray], str]:
