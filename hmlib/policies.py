@@ -442,6 +442,13 @@ def catcher_eval_offsets(episodes: int) -> np.ndarray:
                     dtype=np.int64).reshape(-1, 2)
 
 
+def catcher_reset_options(offsets: np.ndarray, n_bodies: int) -> dict[str, np.ndarray]:
+    """The ``env.reset`` keywords that give episode j of every body the package offset ``offsets[j]``
+    ([episodes, 2]) in a VecEnv of ``n_bodies`` bodies x ``episodes`` copies (env e: body e // episodes,
+    episode e % episodes)."""
+    return {"catcher_offsets": np.tile(np.asarray(offsets, dtype=np.int64), (int(n_bodies), 1))}
+
+
 def make_evaluator(task: str, bodies: Sequence[np.ndarray], episodes: int = 1, max_steps: int | None = None,
                    threads: int | None = None, device: str = "cpu") -> Any:
     """The project's evaluation (:class:`hmlib.ppo.Evaluator`) of ``bodies``: one VecEnv with
@@ -454,7 +461,7 @@ def make_evaluator(task: str, bodies: Sequence[np.ndarray], episodes: int = 1, m
     env = VecEnv(task, list(bodies), copies=k, seed=EVAL_SEED, arch=sim_arch(device), threads=threads)
     options = None
     if task == "Catcher-v0":
-        options = {"catcher_offsets": np.tile(catcher_eval_offsets(k), (len(bodies), 1))}  # env e = body e // k, episode e % k
+        options = catcher_reset_options(catcher_eval_offsets(k), len(bodies))
     return Evaluator(env, list(bodies), episodes=k, seed=EVAL_SEED, max_steps=max_steps, reset_options=options)
 
 

@@ -57,6 +57,7 @@ def noise_returns(task: str, bodies: Sequence[np.ndarray], episodes: int = 8, st
     (returns [n_bodies, episodes] float64, ended_early [n_bodies, episodes] bool). ``offsets``
     [episodes, 2] fixes the Catcher-v0 package offset of episode j of every body (None: Evogym's
     random draw, seeded by ``seed``)."""
+    from hmlib.policies import catcher_reset_options
     from hmlib.ppo import Evaluator
     from hmlib.sim import VecEnv
 
@@ -72,7 +73,7 @@ def noise_returns(task: str, bodies: Sequence[np.ndarray], episodes: int = 8, st
         offsets = np.asarray(offsets, dtype=np.int64)
         if offsets.shape != (episodes, 2):
             raise ValueError(f"offsets must be [episodes={episodes}, 2], got {list(offsets.shape)}")
-        options = {"catcher_offsets": np.tile(offsets, (n, 1))}     # env e = body e // episodes, episode e % episodes
+        options = catcher_reset_options(offsets, n)
     env = VecEnv(task, list(bodies), copies=episodes, seed=seed, threads=threads)
     evaluator = Evaluator(env, list(bodies), episodes=episodes, seed=seed, reset_options=options)
     rng = np.random.default_rng(seed)
