@@ -2,11 +2,13 @@
 
 The table is ``hmlib/data/measured_cost.csv``, one row per (CPU kind, profile, method): seconds per
 PPO iteration and per deterministic evaluation of the 15 training bodies (Walker-v0, one thread),
-with the precision, date and command of the measurement. Two kinds of CPU:
+with the precision, date and command of the measurement. Three kinds of CPU:
 
-- ``amx``: a CPU with bf16 matrix units (amx_bf16 or avx512_bf16; measured on an Intel Xeon with
-  AMX), where ``precision="auto"`` trains in bf16;
-- ``avx2``: a CPU without them (measured on an AMD EPYC, Zen 3, AVX2 only), where it trains in fp32.
+- ``amx``: a CPU with AMX bf16 matrix units (amx_bf16; measured on an Intel Xeon), where
+  ``precision="auto"`` trains in bf16;
+- ``avx512-bf16``: a CPU with AVX-512 bf16 instructions but no AMX (avx512_bf16; measured on an AMD
+  EPYC, Zen 4), where it trains in bf16 too, at about 1.7x the ``amx`` kind's time;
+- ``avx2``: a CPU with neither (measured on an AMD EPYC, Zen 3, AVX2 only), where it trains in fp32.
 
 :func:`machine_kind` says which this machine is (``HMLIB_CPU_BF16`` overrides the detection, see
 :mod:`hmlib.precision`). :func:`cost` looks a (profile, method) up for a kind; what that kind lacks
@@ -21,7 +23,8 @@ from pathlib import Path
 
 COST_FILE = Path(__file__).resolve().parent / "data" / "measured_cost.csv"
 CPU_KINDS: dict[str, str] = {
-    "amx": "a CPU with bf16 matrix units (bf16; measured on an Intel Xeon with AMX)",
+    "amx": "a CPU with AMX bf16 matrix units (bf16; measured on an Intel Xeon)",
+    "avx512-bf16": "a CPU with AVX-512 bf16 but no AMX (bf16; measured on an AMD EPYC, Zen 4)",
     "avx2": "a CPU without bf16 units (fp32; measured on an AMD EPYC, Zen 3, AVX2)",
 }
 COLUMNS = ("cpu_kind", "profile", "method", "precision", "s_per_iteration", "eval_s", "measured", "how")
@@ -42,10 +45,15 @@ class Cost:
 
 
 def machine_kind() -> str:
-    """This machine's CPU kind: "amx" where it has bf16 matrix units, else "avx2"."""
-    from hmlib.precision import cpu_has_bf16
+    """This machine's CPU kind: "avx2" where it counts as having no bf16 units
+    (:func:`hmlib.precision.cpu_has_bf16`), "avx512-bf16" where it lists avx512_bf16 but not
+    amx_bf16, else "amx"."""
+    from hmlib import precision
 
-    return "amx" if cpu_has_bf16() else "avx2"
+    if not precision.cpu_has_bf16():
+        return "avx2"
+    flags = precision.cpu_bf16_flags()
+    return "avx512-bf16" if flags and "amx_bf16" not in flags else "amx"
 
 
 def check_kind(kind: str) -> str:

@@ -93,7 +93,7 @@ def test_round_trip_gives_the_runs_mean_actions(run):
     """Loaded actor == the run's actor with its weights rounded to bf16 (exactly: the same float32
     weights, the same computation); against the unrounded actor within bf16's rounding."""
     ck = storage.load_checkpoint(storage.checkpoint_path(run / "ck", "smoke", "Walker-v0", "hm-d", 0) / "latest.pt")
-    pol = P.load(_paths(run)[0])
+    pol = P.load(_paths(run)[0], precision="fp32")
     rounded, norm = _rounded_model(ck, "hm-d", 2)
     bodies = pol.bodies("train")
     nodes, glob = _random_obs(bodies, 2)
@@ -114,7 +114,7 @@ def test_round_trip_gives_the_runs_mean_actions(run):
 def test_every_method_round_trips(tmp_path, method):
     ck, _ = fake_checkpoint("Pusher-v0", method)
     path = fake_policy(tmp_path, "Pusher-v0", method)
-    pol = P.load(path, method=method, task="Pusher-v0", global_dim=6)
+    pol = P.load(path, method=method, task="Pusher-v0", global_dim=6, precision="fp32")
     assert pol.method == method and pol.iteration == 3 and pol.env_steps == 123
     rounded, _ = _rounded_model(ck, method, 6)
     bodies = pol.bodies("unseen")
@@ -255,7 +255,7 @@ def test_evaluate_refuses_another_task(run):
 def test_evaluate_is_the_runs_evaluation(run):
     """Deterministic: the project's Evaluator on the bf16-rounded run model, number for number."""
     ck = storage.load_checkpoint(storage.checkpoint_path(run / "ck", "smoke", "Walker-v0", "hm-d", 0) / "latest.pt")
-    pol = P.load(_paths(run)[0])
+    pol = P.load(_paths(run)[0], precision="fp32")
     df = P.evaluate(pol, "Walker-v0", "train", max_steps=SMOKE.eval_max_steps)
     assert list(df.columns[:6]) == ["body", "grid", "return", "return_std", "episode_length", "episodes"]
     rounded, norm = _rounded_model(ck, "hm-d", 2)
@@ -327,7 +327,7 @@ def test_bad_body_is_named_before_any_simulation(run, tmp_path, monkeypatch, cap
 
 def test_catcher_evaluation_uses_the_fixed_offsets_per_episode(tmp_path):
     path = fake_policy(tmp_path, "Catcher-v0", "hm-d")
-    pol = P.load(path)
+    pol = P.load(path, precision="fp32")
     ck, _ = fake_checkpoint("Catcher-v0", "hm-d")
     df = P.evaluate(pol, "Catcher-v0", "train", episodes=2, max_steps=8)
     prof = dataclasses.replace(SMOKE, catcher_eval_episodes=2, eval_max_steps=8)
@@ -479,7 +479,7 @@ def test_stochastic_evaluate_is_the_runs_stochastic_evaluation(run):
     """One stochastic evaluation: evaluate(stochastic, seed=the run's seed of that iteration) gives the
     numbers Evaluator.evaluate(stochastic=True, iteration=it) gives the runs' eval_return_stochastic."""
     ck = storage.load_checkpoint(storage.checkpoint_path(run / "ck", "smoke", "Walker-v0", "hm-d", 0) / "latest.pt")
-    pol = P.load(_paths(run)[0])
+    pol = P.load(_paths(run)[0], precision="fp32")
     rounded, norm = _rounded_model(ck, "hm-d", 2)
     ev = ex.run_evaluator("Walker-v0", pol.bodies("train"), SMOKE, 1, "cpu")
     want = ev.evaluate(rounded, norm, stochastic=True, iteration=SMOKE.iterations).mean(axis=1)
@@ -533,7 +533,7 @@ def test_override_profile_and_robots_export_evaluate_and_gallery(body_run, tmp_p
     train_p = storage.policy_path(body_run / "results", name, "Walker-v0", "hm-d", 0, robots="hmlib")
     ft_p = storage.policy_path(body_run / "results", name, "Walker-v0", "hm-d", 0, True, robots="hmlib")
     assert train_p == body_run / "results" / "policies" / name / "hmlib" / "Walker-v0" / "hm-d" / "seed0.pt"
-    pol, ft = P.load(train_p), P.load(ft_p)
+    pol, ft = P.load(train_p, precision="fp32"), P.load(ft_p, precision="fp32")
     assert (pol.profile, pol.robots, ft.robots) == (name, "hmlib", "hmlib")
     assert pol.obs_norm.node_stats == "body" and pol.obs_norm.n_bodies == SMOKE.n_train_bodies
     assert ft.obs_norm.n_bodies == SMOKE.n_unseen_bodies

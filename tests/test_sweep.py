@@ -148,15 +148,26 @@ def test_estimates_come_from_the_measured_table():
 
 
 def test_costs_are_per_cpu_kind_and_the_plan_picks_this_machines(monkeypatch, capsys):
+    from hmlib import precision
+
     table = costs.read_table()
     assert set(table) == set(costs.CPU_KINDS)
-    for kind in costs.CPU_KINDS:             # both kinds measured the paper's iteration of every method
+    for kind in costs.CPU_KINDS:             # every kind measured the paper's iteration of every method
         assert all(costs.cost("cpu", m, kind).measured for m in ("hm-d", "hm-n", "metamorph", "amorpheus"))
-    assert table["avx2"][("cpu", "hm-d")][0] > table["amx"][("cpu", "hm-d")][0]   # fp32 without AMX is slower
+    hm_d = {k: table[k][("cpu", "hm-d")][0] for k in table}
+    assert hm_d["avx2"] > hm_d["avx512-bf16"] > hm_d["amx"]    # fp32 without bf16 units is slowest, AMX fastest
+    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ("amx_bf16", "avx512_bf16"))
+    assert costs.machine_kind() == "amx"
+    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ("avx512_bf16",))
+    assert costs.machine_kind() == "avx512-bf16"
+    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ())
+    assert costs.machine_kind() == "avx2"
     monkeypatch.setenv("HMLIB_CPU_BF16", "0")
+    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ("amx_bf16",))
     assert costs.machine_kind() == "avx2"
     assert grid.stage_seconds(CPU, "hm-d", "train") == grid.stage_seconds(CPU, "hm-d", "train", kind="avx2")
     monkeypatch.setenv("HMLIB_CPU_BF16", "1")
+    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ())
     assert costs.machine_kind() == "amx"
     assert grid.stage_seconds(CPU, "hm-d", "train") == grid.stage_seconds(CPU, "hm-d", "train", kind="amx")
     grid.print_plan([], CPU, "local", 2, 1)

@@ -78,10 +78,11 @@ def test_zero_shot_command_on_a_checkpoint_gives_the_same_rows(runs):
     _, _, kw, on, off = runs
     before = _rows(storage.result_path(on["results_dir"], "zeroshot", TASK, METHOD, 0))
     kw = {k: v for k, v in kw.items() if k != "progress"}
-    path = ex.zero_shot(TASK, METHOD, 0, **kw, **on)  # replaces the rows of the checkpoint's iteration
+    # the run's precision (fp32): "auto" would compute in bf16 on a CPU with bf16 units
+    path = ex.zero_shot(TASK, METHOD, 0, **kw, **on, precision="fp32")  # replaces the rows of the checkpoint's iteration
     assert _strip(_rows(path)) == _strip(before)
     # a run trained without the curve gets its final point from its checkpoint
-    out = ex.zero_shot(TASK, METHOD, 0, **kw, **off)
+    out = ex.zero_shot(TASK, METHOD, 0, **kw, **off, precision="fp32")
     assert _strip(_rows(out)) == [r for r in _strip(before) if r["iteration"] == str(ITERS)]
 
 
