@@ -6,7 +6,9 @@ imageio-ffmpeg is installed) per policy file under ``results/policies/<profile>/
 the four bodies side by side, each panel titled with its split, index and episode return
 (deterministic evaluation, the project's protocol, first episode). Made from the policy files
 alone, no training: ``python -m hmlib gallery`` and the gallery cells of notebooks 01 and 02
-(:func:`for_notebook`, :func:`show`) call :func:`make_gallery`, which skips a GIF newer than its policy.
+(:func:`for_notebook`, :func:`show`) call :func:`make_gallery`, which keeps a GIF made from the same
+policy file: each GIF records its policy's sha256 in a GIF comment (:func:`stamp_gif`), so a fresh
+clone, whose checkout writes files in any order, keeps the committed GIFs.
 Each GIF is kept under :data:`MAX_GIF_BYTES` (frame stride doubled until it fits; 32 colours); one
 gallery cell embeds at most :data:`MAX_EMBED_BYTES` of them and names the rest (:func:`html`).
 """
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import base64
+import hashlib
 import sys
 from pathlib import Path
 from typing import Any, Sequence
@@ -34,6 +37,7 @@ PANEL_SIZE = (2.8, 1.9)   # inches per body panel
 PANEL_DPI = 80
 TEXT_PT = 10.0            # panel titles and header: 10 pt at 80 dpi = 11 px
 MAX_VIEW_WIDTH = 4.0      # sim units: the camera follows the robot with at most this wide a view
+STAMP_PREFIX = b"hmlib-gallery policy-sha256="   # the GIF comment naming the policy file it was made from
 
 
 def gallery_name(task: str, method: str, seed: int, profile: str, finetune: bool = False,
@@ -125,13 +129,82 @@ def gallery_gif(policy: Any, path: str | Path, n_train: int = 2, n_unseen: int =
     return out
 
 
+def file_sha256(path: str | Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _gif_blocks_start(raw: bytes) -> int:
+    """Offset of the first block after a GIF's header, screen descriptor and global colour table."""
+    if len(raw) < 13 or raw[:6] not in (b"GIF87a", b"GIF89a"):
+        raise ValueError("not a GIF file")
+    flags = raw[10]
+    return 13 + (3 * 2 ** ((flags & 7) + 1) if flags & 0x80 else 0)
+
+
+def _first_comment(raw: bytes, at: int) -> tuple[bytes, int] | None:
+    """(text, end offset) of a comment extension starting at ``at``; None when none starts there."""
+    if raw[at:at + 2] != b"\x21\xfe":
+        return None
+    i, text = at + 2, b""
+    while i < len(raw) and raw[i]:
+        text += raw[i + 1:i + 1 + raw[i]]
+        i += 1 + raw[i]
+    return text, i + 1
+
+
+def gif_policy_digest(path: str | Path) -> str | None:
+    """The policy sha256 a gallery GIF records (:func:`stamp_gif`); None for a GIF without one."""
+    raw = Path(path).read_bytes()
+    found = _first_comment(raw, _gif_blocks_start(raw))
+    if found is None or not found[0].startswith(STAMP_PREFIX):
+        return None
+    return found[0][len(STAMP_PREFIX):].decode("ascii")
+
+
+def stamp_gif(path: str | Path, digest: str) -> Path:
+    """Record ``digest`` (a policy file's sha256) in the GIF at ``path`` as a comment extension
+    before its first frame, replacing an earlier stamp; the frames are untouched."""
+    path = Path(path)
+    raw = path.read_bytes()
+    at = _gif_blocks_start(raw)
+    rest = raw[at:]
+    found = _first_comment(raw, at)
+    if found is not None and found[0].startswith(STAMP_PREFIX):
+        rest = raw[found[1]:]
+    text = STAMP_PREFIX + digest.encode("ascii")
+    block = b"\x21\xfe" + b"".join(bytes([len(text[i:i + 255])]) + text[i:i + 255]
+                                    for i in range(0, len(text), 255)) + b"\x00"
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(b"GIF89a" + raw[6:at] + block + rest)
+    tmp.replace(path)
+    return path
+
+
+def gif_is_current(gif: str | Path, policy_file: str | Path, digest: str | None = None) -> bool:
+    """Whether the gallery GIF was made from this policy file: its stamp equals the file's sha256
+    (``digest``, computed when None); a GIF without a stamp counts when it is newer than the file."""
+    gif, policy_file = Path(gif), Path(policy_file)
+    if not gif.is_file():
+        return False
+    stamp = gif_policy_digest(gif)
+    if stamp is None:
+        return gif.stat().st_mtime >= policy_file.stat().st_mtime
+    return stamp == (digest or file_sha256(policy_file))
+
+
 def make_gallery(results_dir: str | Path = "results", figures_dir: str | Path = "figures", profile: str = "cpu",
                  tasks: Sequence[str] | None = None, methods: Sequence[str] | None = None,
                  seeds: Sequence[int] | None = None, finetune: bool | None = None, force: bool = False,
                  max_steps: int | None = None, threads: int | None = None, quiet: bool = False,
                  robots: str | None = "default", device: str = "cpu", precision: str = "auto") -> list[Path]:
     """GIFs of the exported policies found (see :func:`find_policies`, ``robots`` as there) in
-    ``<figures_dir>/gallery/``; a GIF newer than its policy file is kept unless ``force``. Returns
+    ``<figures_dir>/gallery/``; a GIF made from the same policy file (:func:`gif_is_current`) is kept
+    unless ``force``; a GIF made here is stamped with its policy's sha256. Returns
     the GIF paths, in order. ``precision``: the policies compute in it (default auto: the best of
     this machine, :func:`hmlib.policies.load`)."""
     from hmlib.policies import load
@@ -139,11 +212,13 @@ def make_gallery(results_dir: str | Path = "results", figures_dir: str | Path = 
     out = []
     for task, method, seed, ft, src in find_policies(results_dir, profile, tasks, methods, seeds, finetune, robots):
         gif = Path(figures_dir) / GALLERY_DIR / f"{gallery_name(task, method, seed, profile, ft, robots)}.gif"
-        if not force and gif.is_file() and gif.stat().st_mtime >= src.stat().st_mtime:
+        digest = file_sha256(src)
+        if not force and gif_is_current(gif, src, digest):
             out.append(gif)
             continue
         policy = load(src, method=method, task=task, precision=precision, device=device)
         gallery_gif(policy, gif, max_steps=max_steps, threads=threads, device=device)
+        stamp_gif(gif, digest)
         if not quiet:
             print(f"gallery: {shown_path(gif)} ({gif.stat().st_size / 1e6:.2f} MB) from {shown_path(src)}")
         out.append(gif)
@@ -211,7 +286,7 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=None)
     parser.add_argument("--finetune", choices=["yes", "no", "both"], default="both",
                         help="fine-tuned policies, trained ones, or both (default)")
-    parser.add_argument("--force", action="store_true", help="remake GIFs that are newer than their policy")
+    parser.add_argument("--force", action="store_true", help="remake GIFs even where they were made from the same policy file")
     parser.add_argument("--max-steps", type=int, default=None, help="cap on episode length (default: the task's)")
     parser.add_argument("--threads", type=int, default=None, help="simulator threads")
     add_precision_argument(parser)

@@ -37,3 +37,19 @@ def test_the_tables_functions_take_empty_results(kind, tmp_path):
     empty = R.read_results(P.results_dir, kind, P.tasks, P.methods, None, P.profile, P.robots)
     out = T.training_tables(empty) if kind == "train" else T.transfer_tables(empty, empty, empty)
     assert all(t.empty for t in out.values())
+
+
+def test_every_committed_policy_has_its_gallery_gif_stamped_with_it():
+    """`make figures` on a fresh clone keeps the committed GIFs (none is rendered again) only when
+    each records the sha256 of the committed policy file it shows."""
+    from hmlib import TASKS, gallery as G
+    from hmlib.robots import paper_tasks
+
+    stale = []
+    for robots in ("paper", "hmlib"):
+        tasks = [t for t in TASKS if robots == "hmlib" or t in paper_tasks()]
+        for task, method, seed, ft, src in G.find_policies(ROOT / "results", "cpu", tasks=tasks, robots=robots):
+            gif = ROOT / "figures" / G.GALLERY_DIR / f"{G.gallery_name(task, method, seed, 'cpu', ft, robots)}.gif"
+            if not gif.is_file() or G.gif_policy_digest(gif) != G.file_sha256(src):
+                stale.append(gif.name)
+    assert not stale, f"figures/gallery/{{{', '.join(stale)}}} are missing or not made from their policy: run `make figures`"

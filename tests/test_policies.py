@@ -569,3 +569,64 @@ def test_override_profile_and_robots_export_evaluate_and_gallery(body_run, tmp_p
                  str(tmp_path / "fig"), "--max-steps", "5", "--finetune", "no"]) == 0
     assert [p.name for p in (tmp_path / "fig" / "gallery").glob("*.gif")] == \
         [f"Walker-v0_hm-d_seed0_{name}_hmlib.gif"]
+
+
+def test_gallery_stamp_keeps_a_gif_of_the_same_policy_whatever_its_date(run, tmp_path, monkeypatch):
+    """A fresh clone writes files in any order: a GIF older than its policy file is kept when its
+    recorded sha256 is the file's, remade when the file's bytes changed, and stamping leaves the frames alone."""
+    import os
+    import shutil
+
+    import numpy as np
+    from PIL import Image
+
+    res = tmp_path / "results"
+    shutil.copytree(run / "results" / "policies", res / "policies")
+    (gif,) = G.make_gallery(res, tmp_path / "fig", "smoke", finetune=False, max_steps=10, quiet=True)
+    (src,) = [f[-1] for f in G.find_policies(res, "smoke", finetune=False)]
+    assert G.gif_policy_digest(gif) == G.file_sha256(src)
+    def frames_of(path):
+        with Image.open(path) as im:
+            out = []
+            for k in range(im.n_frames):
+                im.seek(k)
+                out.append(np.asarray(im.convert("RGB")))
+            return out
+
+    frames = frames_of(gif)
+    G.stamp_gif(gif, "0" * 64)                                  # a restamp replaces the record
+    assert G.gif_policy_digest(gif) == "0" * 64 and gif.read_bytes().count(G.STAMP_PREFIX) == 1
+    again = frames_of(gif)
+    assert len(again) == len(frames) and all(np.array_equal(a, b) for a, b in zip(frames, again))
+    G.stamp_gif(gif, G.file_sha256(src))
+
+    def no_render(*a, **k):
+        raise AssertionError("the GIF was rendered again")
+
+    later = gif.stat().st_mtime + 100
+    os.utime(src, (later, later))                               # the policy looks newer than its GIF
+    monkeypatch.setattr(G, "gallery_gif", no_render)
+    assert G.make_gallery(res, tmp_path / "fig", "smoke", finetune=False, quiet=True) == [gif]
+    with open(src, "ab") as f:                                  # other bytes: another policy
+        f.write(b"\0")
+    assert not G.gif_is_current(gif, src)
+    with pytest.raises(AssertionError, match="rendered again"):
+        G.make_gallery(res, tmp_path / "fig", "smoke", finetune=False, quiet=True)
+
+
+def test_gallery_without_stamp_falls_back_to_dates(tmp_path):
+    """A GIF from before the stamp counts as current when newer than its policy; non-GIFs are refused."""
+    import os
+
+    from PIL import Image
+
+    gif, src = tmp_path / "a.gif", tmp_path / "p.pt"
+    Image.new("P", (4, 4)).save(gif)
+    src.write_bytes(b"policy")
+    assert G.gif_policy_digest(gif) is None
+    os.utime(src, (1, 1))
+    assert G.gif_is_current(gif, src)
+    os.utime(src, (gif.stat().st_mtime + 10,) * 2)
+    assert not G.gif_is_current(gif, src)
+    with pytest.raises(ValueError, match="not a GIF"):
+        G.gif_policy_digest(src)
