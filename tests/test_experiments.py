@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from hmlib import attention_results as A, experiments as ex, storage
+from hmlib import attention_results as A, experiments as ex, policies as P, storage
 from hmlib.experiments.common import close_envs
 from hmlib.config import get_profile
 
@@ -51,6 +51,11 @@ def _rows(path: Path) -> list[dict]:
     (["sweep", "--tasks", "UpStepper-v0", "--robots", "paper"], "UpStepper-v0 has no paper robot set"),
     (["train", "--task", "Walker-v0", "--method", "hm-d", "--seed", "-1"], "must be >= 0"),
     (["sweep", "--tasks", "Walker-v0", "Nope-v0"], "invalid choice"),
+    (["train", "--task", "Walker-v0", "--method", "hm-d", "--profile", "smoke", "--stop-at", "3"],
+     "--stop-at 3 is not an evaluation iteration: a run checkpoints only every 2 iterations"),
+    (["train", "--task", "Walker-v0", "--method", "hm-d", "--profile", "smoke", "--stop-at", "9"],
+     "--stop-at must be an iteration in 1..4"),
+    (["transfer", "--task", "Walker-v0", "--method", "hm-d", "--profile", "smoke", "--stop-at", "0"], "must be >= 1"),
 ])
 def test_bad_arguments_fail_before_any_work(tmp_path, args, needle):
     out = _cli(*args, *_dirs(tmp_path), timeout=60)
@@ -524,6 +529,35 @@ def test_killed_run_resumes_to_identical_rows(tmp_path):
     stats = [storage.stats_path(d / "results", "train", "Walker-v0", "amorpheus", 0) for d in (a, b)]
     got, want = ([{k: v for k, v in r.items() if k not in timing} for r in _rows(p)] for p in stats)
     assert [int(r["iteration"]) for r in got] == list(range(1, iters + 1)) and got == want
+
+
+def test_stop_at_pauses_at_a_checkpoint_and_resumes_to_identical_rows(tmp_path, capsys):
+    """--stop-at N: rows to N, the policy of iteration N exported, the run incomplete; resuming it
+    (with a later stop, then to the end) gives the rows of an uninterrupted run."""
+    kw = dict(profile="smoke", threads=1, progress=False, iterations=6)
+    a, b = tmp_path / "a", tmp_path / "b"
+    dirs = {d: dict(results_dir=d / "results", checkpoint_dir=d / "ck") for d in (a, b)}
+    csv_a = ex.train("Walker-v0", "amorpheus", 0, stop_at=2, **dirs[a], **kw)
+    out = capsys.readouterr().out
+    assert "train paused at iteration 2 of 6" in out and "--resume continues it" in out
+    assert max(int(r["iteration"]) for r in _rows(csv_a)) == 2
+    status = storage.read_status(a / "ck" / "smoke" / "paper" / "Walker-v0" / "amorpheus" / "seed0" / "train.json")
+    assert status["iteration"] == 2 and not status["complete"]
+    (policy_file,) = (a / "results" / "policies").rglob("seed0.pt")
+    assert P.load(policy_file).iteration == 2
+    ex.train("Walker-v0", "amorpheus", 0, stop_at=2, resume=True, **dirs[a], **kw)
+    assert "at or past --stop-at 2: nothing to do" in capsys.readouterr().out
+    ex.train("Walker-v0", "amorpheus", 0, stop_at=4, resume=True, **dirs[a], **kw)
+    ex.train("Walker-v0", "amorpheus", 0, resume=True, **dirs[a], **kw)
+    assert P.load(policy_file).iteration == 6
+    ex.train("Walker-v0", "amorpheus", 0, **dirs[b], **kw)
+    for kind, drop in (("train", ("wall_s",)), ("zeroshot", ("wall_s",))):
+        got, want = ([{k: v for k, v in r.items() if k not in drop}
+                      for r in _rows(storage.result_path(d / "results", kind, "Walker-v0", "amorpheus", 0))] for d in (a, b))
+        assert len(want) > 0 and got == want, kind
+    got, want = ([{k: v for k, v in r.items() if k not in ("rollout_s", "update_s")}
+                  for r in _rows(storage.stats_path(d / "results", "train", "Walker-v0", "amorpheus", 0))] for d in (a, b))
+    assert [int(r["iteration"]) for r in got] == list(range(1, 7)) and got == want
 
 
 # ----------------------------------------------------------------------------- sweep

@@ -86,6 +86,9 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
         parser.add_argument("--resume", action="store_true",
                             help="continue from the latest checkpoint if there is one (a complete run is skipped)")
         parser.add_argument("--overwrite", action="store_true", help="discard this profile's checkpoint and rows")
+        parser.add_argument("--stop-at", type=pos_int, default=None, metavar="N",
+                            help="pause after the evaluation and checkpoint of iteration N (a multiple of the "
+                                 "profile's evaluation interval) and export the policy there; --resume continues")
     if command in ("transfer", "zeroshot"):
         parser.add_argument("--source", default="latest", choices=list(CHECKPOINT_SOURCES),
                             help="trained weights to evaluate (default latest = final)")
@@ -124,12 +127,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         if cmd == "train":
             train(args.task, args.method, args.seed, resume=args.resume, overwrite=args.overwrite,
-                  progress=not args.no_progress, zero_shot=not args.no_zero_shot, **common)
+                  progress=not args.no_progress, zero_shot=not args.no_zero_shot, stop_at=args.stop_at, **common)
         elif cmd == "zeroshot":
             zero_shot(args.task, args.method, args.seed, source=args.source, precision=args.precision, **common)
         elif cmd == "transfer":
             transfer(args.task, args.method, args.seed, resume=args.resume, overwrite=args.overwrite,
-                     source=args.source, progress=not args.no_progress, **common)
+                     source=args.source, progress=not args.no_progress, stop_at=args.stop_at, **common)
         elif cmd == "attention":
             attention(args.task, args.method, args.seed, body=args.body, split=args.split, layer=args.layer,
                       net=args.net, source=args.source, max_steps=args.max_steps, precision=args.precision,

@@ -11,7 +11,8 @@ from hmlib.experiments.common import (check_source, close_envs, derived_seed, ma
                                       train_identity, unseen_seeds)
 from hmlib.experiments.export import export_if_missing, export_policy
 from hmlib.experiments.identity import RunIdentity
-from hmlib.experiments.loop import Stage, complete_in_results, ppo_loop, prepare_stage
+from hmlib.experiments.loop import (Stage, check_stop_at, complete_in_results, paused_note, ppo_loop,
+                                    prepare_stage, stopped_early)
 from hmlib.robots import resolve_robots
 from hmlib.storage import checkpoint_path, load_checkpoint, policy_path, read_status, result_path, stats_path
 
@@ -20,7 +21,7 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
              checkpoint_dir: str | Path = "checkpoints", resume: bool = False, overwrite: bool = False,
              source: str = "latest", threads: int | None = None, device: str = "cpu",
              progress: bool = True, iterations: int | None = None, robots: str | None = None,
-             overrides: Any = None) -> Path:
+             overrides: Any = None, stop_at: int | None = None) -> Path:
     """Zero-shot + fine-tuning of a complete training run on the unseen bodies; returns the CSV path.
 
     ``source``: "latest" (the final weights, default) or "best" (best mean training evaluation).
@@ -36,7 +37,8 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     trained policy on them (:func:`hmlib.ppo.gather_obs_stats`: sampled actions, no update, no
     weight change) before the zero-shot evaluation, and keep updating during fine-tuning, as the
     original's one VecNormalize per robot; the shared statistics stay frozen. ``iterations``,
-    ``robots``, ``overrides``: those of the training run (see :func:`hmlib.experiments.train`)."""
+    ``robots``, ``overrides``: those of the training run (see :func:`hmlib.experiments.train`);
+    ``stop_at``: pause at that fine-tuning iteration, as there."""
     from hmlib.policies import start_weights
     from hmlib.ppo import PPOTrainer, gather_obs_stats
 
@@ -50,6 +52,7 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
                   ck / "finetune_latest.pt", ck / "finetune_best.pt", ck / "finetune.json",
                   iterations=prof.finetune_iterations, seed_code=2,
                   stats_path=stats_path(results_dir, "transfer", task, method, seed))
+    check_stop_at(stop_at, stage, prof)
     if complete_in_results(stage, results_dir, "transfer", prof, task, method, seed, robots, overwrite):
         return stage.csv_path
     st = read_status(stage.status)
@@ -62,6 +65,8 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     bodies = robot_bodies(task, "unseen", prof.n_unseen_bodies, robots)
     identity = RunIdentity.of("finetune", task, method, seed, prof, bodies, robots, device, source=source)
     state = prepare_stage(stage, identity, resume, overwrite)
+    if stopped_early(stage, state, stop_at):
+        return stage.csv_path
     ft_seed = derived_seed(seed, 2)
     env_seed, stats_seed = unseen_seeds(seed)
     seed_everything(env_seed)
@@ -77,11 +82,12 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
         gather_obs_stats(env, model, obs_norm, bodies, prof.ppo.n_steps, stats_seed, device)
     evaluator = run_evaluator(task, bodies, prof, n_threads, device)
     try:
-        ppo_loop(stage, trainer, evaluator, identity, prof, device, state, progress)
+        ppo_loop(stage, trainer, evaluator, identity, prof, device, state, progress, stop_at=stop_at)
     finally:
         close_envs(env, evaluator.env)
     export_policy(task, method, seed, prof.name, finetune=True, results_dir=results_dir,
                   checkpoint_dir=checkpoint_dir, robots=robots)
+    paused_note(stage, trainer.iteration)
     return stage.csv_path
 
 

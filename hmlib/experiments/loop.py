@@ -118,11 +118,12 @@ class ResultsRecorder:
 
 def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, profile: Profile, device: str,
              resume_state: dict[str, Any] | None, progress: bool, zero_shot: Any = None,
-             record: Callable[[Evaluation], None] | None = None) -> None:
+             record: Callable[[Evaluation], None] | None = None, stop_at: int | None = None) -> None:
     """Evaluate at 0 (unless resumed), then iterate to ``stage.iterations``; at every boundary
     evaluate (and, with ``zero_shot`` (a :class:`hmlib.zeroshot.ZeroShot`), the unseen bodies),
     ``record`` the :class:`Evaluation` (default: a :class:`ResultsRecorder` of the stage),
-    checkpoint ``latest`` (and ``best``), write the status, log, reset the envs."""
+    checkpoint ``latest`` (and ``best``), write the status, log, reset the envs. ``stop_at``: pause
+    after the boundary of that iteration (see :func:`check_stop_at`), the run left resumable."""
     from tqdm.auto import tqdm
 
     recorder = ResultsRecorder(stage, identity, profile)
@@ -191,7 +192,8 @@ def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, 
             boundary(0)
         elif start < stage.iterations:
             trainer.reset_envs(derived_seed(seed, stage.seed_code, start))
-        while trainer.iteration < stage.iterations:
+        end = stage.iterations if stop_at is None else min(stop_at, stage.iterations)
+        while trainer.iteration < end:
             pending.append(stats_row(trainer.iterate(), identity, stage))
             bar.update(1)
             it = trainer.iteration
@@ -199,6 +201,37 @@ def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, 
                 boundary(it)
     finally:
         bar.close()
+
+
+def check_stop_at(stop_at: int | None, stage: Stage, profile: Profile) -> None:
+    """ValueError unless ``stop_at`` (None: run to the end) is an iteration with a checkpoint:
+    a multiple of ``profile.eval_interval`` or the stage's last, in 1..``stage.iterations``."""
+    if stop_at is None:
+        return
+    n, every = stage.iterations, profile.eval_interval
+    if not isinstance(stop_at, int) or isinstance(stop_at, bool) or not 1 <= stop_at <= n:
+        raise ValueError(f"--stop-at must be an iteration in 1..{n} (the {stage.kind} run's length), got {stop_at!r}")
+    if stop_at % every and stop_at != n:
+        raise ValueError(f"--stop-at {stop_at} is not an evaluation iteration: a run checkpoints only every "
+                         f"{every} iterations (profile {profile.name}) and at its last ({n}); "
+                         f"try {max(every, stop_at // every * every)}")
+
+
+def stopped_early(stage: Stage, state: dict[str, Any] | None, stop_at: int | None) -> bool:
+    """Whether a resumed run (its checkpoint ``state``) already stands at or past ``stop_at``, and
+    says so: then there is nothing to run."""
+    if stop_at is None or state is None or int(state["iteration"]) < stop_at or state.get("complete"):
+        return False
+    print(f"{stage.kind} is at iteration {int(state['iteration'])} of {stage.iterations}, at or past "
+          f"--stop-at {stop_at}: nothing to do")
+    return True
+
+
+def paused_note(stage: Stage, iteration: int) -> None:
+    """Say that a run paused before its end (``--stop-at``) and how to continue it."""
+    if iteration < stage.iterations:
+        print(f"{stage.kind} paused at iteration {iteration} of {stage.iterations} (its checkpoint: "
+              f"{stage.latest}); the same command with --resume continues it")
 
 
 def prepare_stage(stage: Stage, identity: RunIdentity, resume: bool, overwrite: bool) -> dict[str, Any] | None:

@@ -9,7 +9,8 @@ from hmlib.experiments.common import (build_model, close_envs, make_vecenv, robo
                                       seed_everything, setup_threads, train_identity, zero_shot_evaluator)
 from hmlib.experiments.export import export_if_missing, export_policy
 from hmlib.experiments.identity import RunIdentity
-from hmlib.experiments.loop import Stage, complete_in_results, ppo_loop, prepare_stage
+from hmlib.experiments.loop import (Stage, check_stop_at, complete_in_results, paused_note, ppo_loop,
+                                    prepare_stage, stopped_early)
 from hmlib.robots import resolve_robots
 from hmlib.storage import checkpoint_path, load_checkpoint, read_status, result_path, stats_path
 
@@ -18,7 +19,7 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
           checkpoint_dir: str | Path = "checkpoints", resume: bool = False, overwrite: bool = False,
           threads: int | None = None, device: str = "cpu", progress: bool = True,
           iterations: int | None = None, robots: str | None = None, overrides: Any = None,
-          zero_shot: bool = True) -> Path:
+          zero_shot: bool = True, stop_at: int | None = None) -> Path:
     """Train one (task, method, seed) run at ``profile``; returns the results CSV path.
 
     ``zero_shot``: also evaluate the policy on the unseen bodies at every evaluation (rows to
@@ -27,7 +28,10 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
     ``iterations`` overrides the profile's training length (it becomes part of the run's config).
     ``robots``: "paper" | "hmlib" | None (the task's default: paper where it has one). ``overrides``:
     PPOConfig fields (``["node_stats=body", "lr=3e-4"]`` or a dict); the profile name recorded in
-    rows and checkpoint paths then carries them (``cpu+lr=0.0003+node_stats=body``)."""
+    rows and checkpoint paths then carries them (``cpu+lr=0.0003+node_stats=body``). ``stop_at``: pause
+    after the evaluation and checkpoint of that iteration (a multiple of the profile's
+    ``eval_interval``), export the policy as it stands there, and leave the run to ``resume``; its
+    rows are those an uninterrupted run has up to there."""
     from hmlib.ppo import PPOTrainer
 
     prof = run_profile(task, method, seed, profile, overrides, iterations)
@@ -39,6 +43,7 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
                   ck / "latest.pt", ck / "best.pt", ck / "train.json", iterations=prof.iterations, seed_code=1,
                   stats_path=stats_path(results_dir, "train", task, method, seed),
                   zeroshot_path=result_path(results_dir, "zeroshot", task, method, seed) if zero_shot else None)
+    check_stop_at(stop_at, stage, prof)
     st = read_status(stage.status)
     if resume and st and st.get("complete") and stage.latest.exists():
         train_identity(task, method, seed, prof, robots, device).check(load_checkpoint(stage.latest), stage.latest)
@@ -50,6 +55,8 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
     bodies = robot_bodies(task, "train", prof.n_train_bodies, robots)
     identity = RunIdentity.of("train", task, method, seed, prof, bodies, robots, device)
     state = prepare_stage(stage, identity, resume, overwrite)
+    if stopped_early(stage, state, stop_at):
+        return stage.csv_path
     seed_everything(seed)
     env = make_vecenv(task, bodies, prof.ppo.n_envs, seed, n_threads, arch)
     model = build_model(method, env.global_dim, prof.model_overrides).to(device)
@@ -57,12 +64,13 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
     evaluator = run_evaluator(task, bodies, prof, n_threads, device)
     unseen = zero_shot_evaluator(task, prof, seed, robots, n_threads, device) if zero_shot else None
     try:
-        ppo_loop(stage, trainer, evaluator, identity, prof, device, state, progress, unseen)
+        ppo_loop(stage, trainer, evaluator, identity, prof, device, state, progress, unseen, stop_at=stop_at)
     finally:
         close_envs(env, evaluator.env)
         if unseen is not None:
             unseen.close()
     export_policy(task, method, seed, prof.name, finetune=False, results_dir=results_dir,
                   checkpoint_dir=checkpoint_dir, robots=robots)
+    paused_note(stage, trainer.iteration)
     return stage.csv_path
 
