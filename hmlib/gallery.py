@@ -160,7 +160,11 @@ def _first_comment(raw: bytes, at: int) -> tuple[bytes, int] | None:
 def gif_policy_digest(path: str | Path) -> str | None:
     """The policy sha256 a gallery GIF records (:func:`stamp_gif`); None for a GIF without one."""
     raw = Path(path).read_bytes()
-    found = _first_comment(raw, _gif_blocks_start(raw))
+    try:
+        start = _gif_blocks_start(raw)
+    except ValueError:
+        raise ValueError(f"{path} is not a GIF file") from None
+    found = _first_comment(raw, start)
     if found is None or not found[0].startswith(STAMP_PREFIX):
         return None
     return found[0][len(STAMP_PREFIX):].decode("ascii")
@@ -187,11 +191,15 @@ def stamp_gif(path: str | Path, digest: str) -> Path:
 
 def gif_is_current(gif: str | Path, policy_file: str | Path, digest: str | None = None) -> bool:
     """Whether the gallery GIF was made from this policy file: its stamp equals the file's sha256
-    (``digest``, computed when None); a GIF without a stamp counts when it is newer than the file."""
+    (``digest``, computed when None); a GIF without a stamp counts when it is newer than the file,
+    a file that is not a GIF never."""
     gif, policy_file = Path(gif), Path(policy_file)
     if not gif.is_file():
         return False
-    stamp = gif_policy_digest(gif)
+    try:
+        stamp = gif_policy_digest(gif)
+    except ValueError:   # a damaged file: made again
+        return False
     if stamp is None:
         return gif.stat().st_mtime >= policy_file.stat().st_mtime
     return stamp == (digest or file_sha256(policy_file))

@@ -628,5 +628,7 @@ def test_gallery_without_stamp_falls_back_to_dates(tmp_path):
     assert G.gif_is_current(gif, src)
     os.utime(src, (gif.stat().st_mtime + 10,) * 2)
     assert not G.gif_is_current(gif, src)
-    with pytest.raises(ValueError, match="not a GIF"):
+    with pytest.raises(ValueError, match="p.pt is not a GIF file"):
         G.gif_policy_digest(src)
+    gif.write_bytes(b"")                                       # a damaged GIF is made again
+    assert not G.gif_is_current(gif, src)
