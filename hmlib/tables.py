@@ -257,6 +257,14 @@ def training_tables(train: pd.DataFrame) -> dict[str, pd.DataFrame]:
             "table_train_at_iterations": at_iterations_table(train, EVAL_ITERATIONS)}
 
 
+def _pace(ratio: float) -> str:
+    """Words for ours / the paper's: like (>= 0.9), a little slower (0.75-0.9), slower (0.5-0.75),
+    far slower (under half)."""
+    return ("like the paper or faster" if ratio >= 0.9 else "a little slower than the paper" if ratio >= 0.75
+            else "slower than the paper" if ratio >= 0.5
+            else "far slower than the paper (under half: worth finding out why)")
+
+
 def pace_sentences(at_iterations: pd.DataFrame, min_paper: float = RATIO_MIN_PAPER,
                    flat: float = 0.2) -> list[str]:
     """One sentence per (task, method, robots) of :func:`at_iterations_table`: at the last
@@ -267,7 +275,8 @@ def pace_sentences(at_iterations: pd.DataFrame, min_paper: float = RATIO_MIN_PAP
     being an untrained policy's). Where the paper's curve is below ``min_paper`` a ratio means
     nothing: the sentence compares the gains alone; a gain within ``flat`` of zero counts as flat.
     Where the ratio is under 0.9 but the paper's curve starts more than ``flat`` higher at
-    iteration 0 and ours has gained as much or more, the sentence says that instead of a pace."""
+    iteration 0, the sentence says so and judges by the gains: ours as much or more, or the pace of
+    ours / the paper's gain (where the paper's gained more than ``flat``)."""
     out = []
     for (task, method, robots), t in at_iterations.groupby(["task", "method", "robots"], sort=False):
         r = t.sort_values("iteration").iloc[-1]
@@ -295,14 +304,18 @@ def pace_sentences(at_iterations: pd.DataFrame, min_paper: float = RATIO_MIN_PAP
         else:
             ratio = ours / paper
             start_gap = (paper - p_gain) - (ours - gain)           # the paper's iteration-0 point minus ours
+            lower = f" ({ratio:.0%}): below the paper's curve, which starts {start_gap:.2f} higher " \
+                    f"(where the curves start: docs/fidelity.md)"
             if ratio < 0.9 and gain >= p_gain and start_gap > flat:
-                out.append(head + f" ({ratio:.0%}): below the paper's curve, which starts {start_gap:.2f} higher "
-                                  f"(where the curves start: docs/fidelity.md), but since iteration 0 ours gained "
-                                  f"{gain:+.2f}, the paper's {p_gain:+.2f}: as much as the paper's or more.")
+                out.append(head + f"{lower}, but since iteration 0 ours gained {gain:+.2f}, the paper's "
+                                  f"{p_gain:+.2f}: as much as the paper's or more.")
                 continue
-            pace = ("like the paper or faster" if ratio >= 0.9 else "a little slower than the paper" if ratio >= 0.75
-                    else "slower than the paper" if ratio >= 0.5
-                    else "far slower than the paper (under half: worth finding out why)")
+            if ratio < 0.9 and start_gap > flat and p_gain > flat:   # the start hides the pace: judge by the gains
+                g = gain / p_gain
+                out.append(head + f"{lower}; since iteration 0 ours gained {gain:+.2f}, the paper's {p_gain:+.2f} "
+                                  f"({g:.0%} of its gain): {_pace(g)}, by the gains.")
+                continue
+            pace = _pace(ratio)
             since = "" if math.isnan(gain) or math.isnan(p_gain) else \
                 f" Since iteration 0 ours gained {gain:+.2f}, the paper's {p_gain:+.2f}."
             out.append(head + f" ({ratio:.0%}): {pace}.{since}")

@@ -610,8 +610,13 @@ def test_a_pace_sentence_names_a_lower_start_when_the_gains_say_ours_learns_as_f
     t = pd.DataFrame([dict(task="UpStepper-v0", method="hm-d", robots="hmlib", iteration=10, seeds=1,
                            ours_stoch=-0.18, paper=0.92, stoch_gain=0.90, paper_gain=-0.03),
                       dict(task="Walker-v0", method="metamorph", robots="paper", iteration=50, seeds=1,
-                           ours_stoch=1.98, paper=4.07, stoch_gain=2.12, paper_gain=4.24)])
-    upstepper, walker = T.pace_sentences(t)
+                           ours_stoch=1.98, paper=4.07, stoch_gain=2.12, paper_gain=4.24),
+                      dict(task="UpStepper-v0", method="amorpheus", robots="hmlib", iteration=50, seeds=1,
+                           ours_stoch=-0.40, paper=1.12, stoch_gain=0.58, paper_gain=0.85)])
+    upstepper, walker, slower = T.pace_sentences(t)
+    assert "(-36%): below the paper's curve, which starts 1.25 higher" in slower   # 0.27 against -0.98
+    assert "ours gained +0.58, the paper's +0.85 (68% of its gain): slower than the paper, by the gains." in slower
+    assert "far slower" not in slower
     assert "(-20%): below the paper's curve, which starts 2.03 higher" in upstepper
     assert "ours gained +0.90, the paper's -0.03: as much as the paper's or more." in upstepper
     assert "far slower" not in upstepper
