@@ -47,7 +47,7 @@ def test_every_committed_policy_has_its_gallery_gif_stamped_with_it():
 
     stale = []
     for robots in ("paper", "hmlib"):
-        tasks = [t for t in TASKS if robots == "hmlib" or t in paper_tasks()]
+        tasks = paper_tasks() if robots == "paper" else TASKS
         for task, method, seed, ft, src in G.find_policies(ROOT / "results", "cpu", tasks=tasks, robots=robots):
             gif = ROOT / "figures" / G.GALLERY_DIR / f"{G.gallery_name(task, method, seed, 'cpu', ft, robots)}.gif"
             if not gif.is_file() or G.gif_policy_digest(gif) != G.file_sha256(src):

@@ -585,6 +585,7 @@ def test_gallery_stamp_keeps_a_gif_of_the_same_policy_whatever_its_date(run, tmp
     (gif,) = G.make_gallery(res, tmp_path / "fig", "smoke", finetune=False, max_steps=10, quiet=True)
     (src,) = [f[-1] for f in G.find_policies(res, "smoke", finetune=False)]
     assert G.gif_policy_digest(gif) == G.file_sha256(src)
+
     def frames_of(path):
         with Image.open(path) as im:
             out = []
