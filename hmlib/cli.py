@@ -32,6 +32,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "model": ("hmlib.bench.model", "model train/inference samples/s"),
     "train": ("hmlib.bench.train", "PPO rollout + update throughput"),
     "learning": ("hmlib.bench.learning", "bf16 vs fp32 learning curves (three short Walker-v0 runs)"),
+    "fit": ("hmlib.bench.fit", "supervised screen: how fast model variants fit a trained policy's actions and returns"),
     "untrained": ("hmlib.bench.untrained", "return of an untrained policy's action noise on a body set (where a curve starts)"),
 }
 

@@ -111,7 +111,7 @@ def costs_block() -> str:
 
     cpu = get_profile("cpu")
     kinds = "; ".join(f"`{k}`: {what}" for k, what in CPU_KINDS.items())
-    lines = [COSTS_BEGIN, "", f"One thread, Walker-v0 ({kinds}):", "",
+    lines = [COSTS_BEGIN, "", f"One thread, Walker-v0 ({kinds}). {_spread_sentence()}", "",
              "| CPU kind | method | s per `cpu` iteration | training run, h | fine-tuning, h |",
              "|---|---|---|---|---|"]
     for kind in CPU_KINDS:
@@ -123,6 +123,21 @@ def costs_block() -> str:
             lines.append(f"| {kind} | {method} | {c.s_per_iteration:.0f}{mark} | {train / 3600:.1f} | "
                          f"{tune / 3600:.1f} |")
     return "\n".join(lines + ["", COSTS_END])
+
+
+def _spread_sentence() -> str:
+    """How far apart the CPU kinds are: the method whose ``cpu`` iteration differs most between
+    its cheapest and its dearest kind, with both figures."""
+    from hmlib.costs import CPU_KINDS, cost
+
+    spreads = []
+    for method in METHODS:
+        secs = {kind: cost("cpu", method, kind).s_per_iteration for kind in CPU_KINDS}
+        lo, hi = min(secs, key=secs.get), max(secs, key=secs.get)
+        spreads.append((secs[hi] / secs[lo], method, secs[lo], lo, secs[hi], hi))
+    ratio, method, s_lo, lo, s_hi, hi = max(spreads)
+    return (f"The cost of one method differs by up to {ratio:.1f}x between the kinds ({method}: "
+            f"{s_lo:.0f} s on `{lo}` against {s_hi:.0f} s on `{hi}`).")
 
 
 def _replace(text: str, begin: str, end: str, block: str, readme: Path) -> str:

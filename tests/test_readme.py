@@ -63,3 +63,15 @@ def test_the_progress_table_names_each_seeds_last_iteration_of_the_profile(tmp_p
     assert "| Walker-v0 | paper | s0 20, s1 10; fine-tuned s0 10 |" in readme.results_block(tmp_path)
     # the transfer file's quick rows are of our generated robots, not Walker-v0's default (the paper's)
     assert readme.progress_table(tmp_path, profile="quick").loc[0, "hm-d"] == "-"
+
+
+def test_the_costs_block_names_the_widest_spread_between_cpu_kinds(monkeypatch):
+    from hmlib import costs
+
+    secs = {("hm-d", "amx"): 100.0, ("hm-d", "avx2"): 300.0, ("hm-d", "avx512-bf16"): 150.0}
+    monkeypatch.setattr(costs, "cost", lambda profile, method, kind: costs.Cost(
+        secs.get((method, kind), 200.0), 10.0, True))
+    sentence = readme._spread_sentence()
+    assert sentence == "The cost of one method differs by up to 3.0x between the kinds (hm-d: 100 s on `amx` " \
+                       "against 300 s on `avx2`)."
+    assert sentence in readme.costs_block()
