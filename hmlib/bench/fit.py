@@ -1,7 +1,7 @@
 """How fast can a model variant learn a trained controller and its returns? A supervised screen.
 
 ``python -m hmlib bench fit --policy FILE --method M [--variants base model.pos_std=1.0 ...]
-[--steps 240] [--eval-every 40] [--copies 8] [--holdout 2] [--horizon 128] [--profile cpu]
+[--steps 480] [--eval-every 80] [--copies 8] [--holdout 2] [--horizon 128] [--profile cpu]
 [--seed 0] [--init-seeds 0 1]``
 
 A screen for model options before paying for RL runs with them (an ablation at the ``cpu``
@@ -20,13 +20,13 @@ Every variant (``base``: the profile as it is; else comma-separated overrides as
 --set``, e.g. ``model.pos_std=1.0,model.embed_bias=default``) is built from each of the
 ``--init-seeds`` (default: ``--seed``, which also seeds the rollout's noise), so variants share
 their initial weights where their options allow, and the spread over init seeds is the yardstick
-for a difference between variants; each is fitted with the profile's optimiser settings (Adam, lr, eps, gradient-norm clip, minibatch size,
-precision) on the envs of all but the last ``--holdout`` copies of each body, for ``--steps``
-steps: actor loss the mean squared error of the mean action over actuator cells, critic loss that
-of the value. Every ``--eval-every`` steps it reports the held-out R^2 of both (1 - SSE / SST over
-the held-out copies' samples). It says how fast an architecture can represent a good
-controller's cell-specific actions and its returns from the same states; it does not say how fast
-PPO learns with it, which only a run can.
+for a difference between variants; each is fitted with the profile's optimiser settings (Adam, lr,
+eps, gradient-norm clip, minibatch size, precision) on the envs of all but the last ``--holdout``
+copies of each body, for ``--steps`` steps: actor loss the mean squared error of the mean action
+over actuator cells, critic loss that of the value. Every ``--eval-every`` steps it reports the
+held-out R^2 of both (1 - SSE / SST over the held-out copies' samples). It says how fast an
+architecture can represent a good controller's cell-specific actions and its returns from the same
+states; it does not say how fast PPO learns with it, which only a run can.
 
 Prints one line per variant and evaluation, then, as its last line, one JSON object.
 """
@@ -49,8 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--variants", nargs="+", default=["base"],
                         help="'base' or comma-separated overrides (model.pos_std=1.0,...); default: base")
     parser.add_argument("--profile", default="cpu", help="optimiser settings and precision (default cpu)")
-    parser.add_argument("--steps", type=int, default=240, help="gradient steps per variant (default 240)")
-    parser.add_argument("--eval-every", type=int, default=40, help="held-out evaluation every N steps (default 40)")
+    parser.add_argument("--steps", type=int, default=480, help="gradient steps per variant (default 480)")
+    parser.add_argument("--eval-every", type=int, default=80, help="held-out evaluation every N steps (default 80)")
     parser.add_argument("--copies", type=int, default=8, help="envs per body in the teacher's rollout (default 8)")
     parser.add_argument("--holdout", type=int, default=2, help="copies per body held out (default 2)")
     parser.add_argument("--rollout-steps", type=int, default=128, help="steps whose samples are fitted (default 128)")
