@@ -77,13 +77,16 @@ class FitData:
 
 def discounted_to_go(rewards: np.ndarray, dones: np.ndarray, factor: float) -> np.ndarray:
     """[S, E] sum over k of factor^k r[t + k], cut after a step whose ``dones`` is set (that
-    step's reward counted), 0 beyond the last step."""
-    out = np.zeros_like(rewards, dtype=np.float64)
-    acc = np.zeros(rewards.shape[1], dtype=np.float64)
-    for t in range(len(rewards) - 1, -1, -1):
-        acc = rewards[t] + factor * (1.0 - dones[t]) * acc
-        out[t] = acc
-    return out
+    step's reward counted), 0 beyond the last step: :func:`hmlib.ppo.compute_gae`'s advantages
+    with zero values and gamma = ``factor``, lambda = 1."""
+    import torch
+
+    from hmlib.ppo import compute_gae
+
+    r = torch.as_tensor(rewards, dtype=torch.float64)
+    zeros = torch.zeros_like(r)
+    adv, _ = compute_gae(r, zeros, torch.as_tensor(dones, dtype=torch.float64), zeros[0], factor, 1.0)
+    return adv.numpy()
 
 
 def held_out_envs(body_index: np.ndarray, holdout: int) -> np.ndarray:
