@@ -414,6 +414,28 @@ class IterationStats:
     episodes_done: int
 
 
+def _as_tensors(obj: Any) -> Any:
+    """numpy arrays -> torch tensors, through dicts and lists (plain values kept)."""
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(obj))
+    if isinstance(obj, dict):
+        return {k: _as_tensors(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_as_tensors(v) for v in obj]
+    return obj
+
+
+def _as_arrays(obj: Any) -> Any:
+    """The inverse of :func:`_as_tensors`."""
+    if isinstance(obj, torch.Tensor):
+        return obj.numpy()
+    if isinstance(obj, dict):
+        return {k: _as_arrays(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_as_arrays(v) for v in obj]
+    return obj
+
+
 class PPOTrainer:
     """PPO on one VecEnv of many bodies with one ActorCritic.
 
@@ -466,6 +488,24 @@ class PPOTrainer:
         """Reset every training env (``env.reset(seed)``) and the running discounted returns."""
         self._obs = self.env.reset(seed=int(seed))
         self.reward_scaler.reset_returns()
+
+    @property
+    def can_save_envs(self) -> bool:
+        """Whether the env can hand over its state (``get_state`` / ``set_state``, as VecEnv)."""
+        return hasattr(self.env, "get_state") and hasattr(self.env, "set_state")
+
+    def env_state(self) -> dict[str, Any]:
+        """The training envs between two iterations, as tensors and plain types (weights_only-safe):
+        what :meth:`load_env_state` continues from where a run would otherwise :meth:`reset_envs`."""
+        if self._obs is None:
+            raise RuntimeError("call reset_envs(seed) before env_state()")
+        return _as_tensors(self.env.get_state())
+
+    def load_env_state(self, state: dict[str, Any]) -> None:
+        """Continue the envs from :meth:`env_state` (the running discounted returns come with
+        :meth:`load_state_dict`)."""
+        self.env.set_state(_as_arrays(state))
+        self._obs = self.env.observe()
 
     def _prep(self, obs: Any, update: bool) -> tuple[torch.Tensor, torch.Tensor]:
         if update and not self.freeze_obs:
@@ -585,7 +625,8 @@ class PPOTrainer:
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue exactly (tensors / plain types only: weights_only-safe).
 
-        The environments themselves are not saved: runs reset them right after every checkpoint.
+        The environments are not in it: :meth:`env_state` holds them where a run goes on between
+        evaluations; elsewhere runs reset them right after the checkpoint.
         """
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "obs_norm": self.obs_norm.state_dict(), "reward_scaler": self.reward_scaler.state_dict(),

@@ -11,8 +11,9 @@ The layout (the one place that says it; runners write it, :mod:`hmlib.results` r
 - ``results/policies/<profile>/<robots>/<task>/<method>/seed<S>[-finetune].pt``: exported policies
   (:mod:`hmlib.policies`); profile and robot set are folder levels (as in ``checkpoints/``)
   because a CSV holds rows of several profiles and robot sets while a file holds one policy
-- ``checkpoints/<profile>/<robots>/<task>/<method>/seed<S>/``: ``latest.pt``, ``best.pt``,
-  ``finetune_*.pt`` and the ``*.json`` status of each stage
+- ``checkpoints/<profile>/<robots>/<task>/<method>/seed<S>/``: ``latest.pt`` (the last evaluation),
+  ``best.pt``, ``partial.pt`` (the last iteration since, with the envs' state), ``finetune_*.pt``
+  and the ``*.json`` status of each stage
 
 Every write is atomic (a temporary file in the same folder, fsync, rename) or an fsynced append
 under an exclusive lock, so a run killed at any moment leaves whole files, and two runs sharing a

@@ -210,3 +210,40 @@ def test_backend_init_is_idempotent_and_checks_input(monkeypatch):
         backend.default_threads()
     monkeypatch.setenv("HMLIB_THREADS", "3")
     assert backend.default_threads() == 3
+
+
+@pytest.mark.parametrize("task, storage", [("Pusher-v0", "ndarray"), ("UpStepper-v0", "field")])
+def test_state_handed_to_another_engine_continues_bit_for_bit(task, storage):
+    """get_state after 8 steps, set_state on an engine over the same scenes that went elsewhere:
+    the next steps equal the original's (so no array the steps write is left out)."""
+    eng, scenes, recs = _two_task_engine(task, 2)
+    other = Engine(scenes, storage=storage)
+    for t in range(8):
+        eng.step(_actions(recs, t, eng.max_actuators))
+    state = eng.get_state()
+    for t in range(8, 20):
+        other.step(_actions(recs, t + 7, other.max_actuators))     # somewhere else
+    ref = []
+    for t in range(8, 20):
+        eng.step(_actions(recs, t, eng.max_actuators))
+        ref.append((eng.pos.copy(), eng.vel.copy()))
+    other.set_state(state)
+    for t, (pos, vel) in zip(range(8, 20), ref):
+        other.step(_actions(recs, t, other.max_actuators))
+        np.testing.assert_array_equal(other.pos, pos)
+        np.testing.assert_array_equal(other.vel, vel)
+    other.close()
+
+
+def test_state_of_other_scenes_is_refused_and_changes_nothing():
+    eng, scenes, recs = _two_task_engine("Walker-v0", 2)
+    small = Engine([build_scene("Walker-v0", np.array([[3, 3], [3, 3]]))])
+    before = small.get_state()
+    with pytest.raises(ValueError, match="other scenes"):
+        small.set_state(eng.get_state())
+    state = eng.get_state()
+    del state["_pt"]
+    with pytest.raises(ValueError, match="lacks '_pt'"):
+        eng.set_state(state)
+    for k, v in small.get_state().items():
+        np.testing.assert_array_equal(v, before[k])

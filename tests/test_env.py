@@ -35,6 +35,14 @@ class FakeEngine:
         self.pos[env_ids] = self.pos0[env_ids]
         self.vel[env_ids] = 0.0
 
+    def get_state(self):
+        return {"pos": self.pos.copy(), "vel": self.vel.copy(), "pos0": self.pos0.copy()}
+
+    def set_state(self, state):
+        if state["pos"].shape != self.pos.shape:
+            raise ValueError("engine state comes from other scenes")
+        self.pos[...], self.vel[...], self.pos0[...] = state["pos"], state["vel"], state["pos0"]
+
     def step(self, actions):
         self.last_actions = actions.copy()
         unstable = np.zeros(self.E, bool)
@@ -372,3 +380,47 @@ def test_make_accepts_other_body_shapes():
     assert np.isfinite(obs).all() and not term
     with pytest.raises(ValueError, match="shape"):
         VecEnv("Walker-v0", [np.array([[3, 3, 3, 3, 3, 3, 3]])])
+
+
+def test_vecenv_state_continues_bit_for_bit_across_auto_resets():
+    """Catcher (offsets drawn from per-env generators at every auto-reset): a VecEnv handed another's
+    state mid-episode gives the same observations, rewards and ends from there on."""
+    bodies = [BODY_A, BODY_B]
+    a, b = VecEnv("Catcher-v0", bodies, copies=2, seed=4), VecEnv("Catcher-v0", bodies, copies=2, seed=9)
+    for env in (a, b):
+        env.max_episode_steps = 5
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-0.4, 0.6, size=(20, a.num_envs, 25))
+    a.reset(seed=4)
+    b.reset(seed=9)
+    for t in range(7):
+        a.step(acts[t])
+        b.step(acts[-1 - t])
+    state = a.get_state()
+    ref = [a.step(acts[t]) for t in range(7, 20)]
+    b.set_state(state)
+    np.testing.assert_array_equal(b.catcher_offsets, state["offsets"])
+    for t, (obs, r, term, trunc, info) in zip(range(7, 20), ref):
+        got = b.step(acts[t])
+        np.testing.assert_array_equal(got[0].nodes, obs.nodes)
+        np.testing.assert_array_equal(got[0].globals, obs.globals)
+        np.testing.assert_array_equal(got[1], r)
+        np.testing.assert_array_equal(got[3], trunc)
+        np.testing.assert_array_equal(got[4]["episode_return"], info["episode_return"])
+    assert sum(int(x[3].sum()) for x in ref) >= a.num_envs       # auto-resets happened after the hand-over
+
+
+def test_vecenv_refuses_a_state_of_another_task_or_size():
+    a = VecEnv("Walker-v0", [BODY_A], copies=2, engine_factory=FakeEngine)
+    b = VecEnv("Pusher-v0", [BODY_A], copies=2, engine_factory=FakeEngine)
+    c = VecEnv("Walker-v0", [BODY_A], copies=3, engine_factory=FakeEngine)
+    for env in (a, b, c):
+        env.reset(seed=0)
+    with pytest.raises(ValueError, match="'Pusher-v0' with 2 envs, this VecEnv 'Walker-v0'"):
+        a.set_state(b.get_state())
+    with pytest.raises(ValueError, match="with 3 envs"):
+        a.set_state(c.get_state())
+    state = a.get_state()
+    del state["rng_words"]
+    with pytest.raises(ValueError, match="lacks \\['rng_words'\\]"):
+        a.set_state(state)

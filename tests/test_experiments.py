@@ -51,8 +51,6 @@ def _rows(path: Path) -> list[dict]:
     (["sweep", "--tasks", "UpStepper-v0", "--robots", "paper"], "UpStepper-v0 has no paper robot set"),
     (["train", "--task", "Walker-v0", "--method", "hm-d", "--seed", "-1"], "must be >= 0"),
     (["sweep", "--tasks", "Walker-v0", "Nope-v0"], "invalid choice"),
-    (["train", "--task", "Walker-v0", "--method", "hm-d", "--profile", "smoke", "--stop-at", "3"],
-     "--stop-at 3 is not an evaluation iteration: a run checkpoints only every 2 iterations"),
     (["train", "--task", "Walker-v0", "--method", "hm-d", "--profile", "smoke", "--stop-at", "9"],
      "--stop-at must be an iteration in 1..4"),
     (["transfer", "--task", "Walker-v0", "--method", "hm-d", "--profile", "smoke", "--stop-at", "0"], "must be >= 1"),
@@ -558,6 +556,81 @@ def test_stop_at_pauses_at_a_checkpoint_and_resumes_to_identical_rows(tmp_path, 
     got, want = ([{k: v for k, v in r.items() if k not in ("rollout_s", "update_s")}
                   for r in _rows(storage.stats_path(d / "results", "train", "Walker-v0", "amorpheus", 0))] for d in (a, b))
     assert [int(r["iteration"]) for r in got] == list(range(1, 7)) and got == want
+
+
+def _same_rows(a: Path, b: Path) -> None:
+    """Results, zero-shot and diagnostics rows of the Walker-v0 amorpheus seed-0 run under a and b
+    are equal but for the seconds."""
+    for kind in ("train", "zeroshot"):
+        got, want = ([{k: v for k, v in r.items() if k != "wall_s"}
+                      for r in _rows(storage.result_path(d / "results", kind, "Walker-v0", "amorpheus", 0))]
+                     for d in (a, b))
+        assert len(want) > 0 and got == want, kind
+    got, want = ([{k: v for k, v in r.items() if k not in ("rollout_s", "update_s")}
+                  for r in _rows(storage.stats_path(d / "results", "train", "Walker-v0", "amorpheus", 0))]
+                 for d in (a, b))
+    assert len(want) > 0 and got == want
+
+
+def test_a_run_paused_between_evaluations_goes_on_with_its_envs(tmp_path, capsys):
+    """--stop-at 3 (evaluations every 2): partial.pt holds iteration 3 with the envs' state and the
+    diagnostics row not yet written; resuming gives the rows of an uninterrupted run, and the
+    evaluation of iteration 4 removes partial.pt. A torn partial.pt costs only its iterations."""
+    kw = dict(profile="smoke", threads=1, progress=False, iterations=6)
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    dirs = {d: dict(results_dir=d / "results", checkpoint_dir=d / "ck") for d in (a, b, c)}
+    ck = a / "ck" / "smoke" / "paper" / "Walker-v0" / "amorpheus" / "seed0"
+    ex.train("Walker-v0", "amorpheus", 0, stop_at=3, **dirs[a], **kw)
+    assert f"paused at iteration 3 of 6 (its checkpoint: {ck / 'partial.pt'})" in capsys.readouterr().out
+    part = storage.load_checkpoint(ck / "partial.pt")
+    assert part["iteration"] == 3 and storage.load_checkpoint(ck / "latest.pt")["iteration"] == 2
+    assert [r["iteration"] for r in part["pending"]] == [3] and "envs" in part
+    assert storage.read_status(ck / "train.json")["iteration"] == 3
+    stats = storage.stats_path(a / "results", "train", "Walker-v0", "amorpheus", 0)
+    assert [int(r["iteration"]) for r in _rows(stats)] == [1, 2]
+    ex.train("Walker-v0", "amorpheus", 0, stop_at=5, resume=True, **dirs[a], **kw)
+    assert storage.load_checkpoint(ck / "partial.pt")["iteration"] == 5
+    ex.train("Walker-v0", "amorpheus", 0, resume=True, **dirs[a], **kw)
+    assert not (ck / "partial.pt").exists()
+    ex.train("Walker-v0", "amorpheus", 0, **dirs[b], **kw)
+    _same_rows(a, b)
+    # a torn partial.pt: the run goes on from latest.pt, to the same rows
+    ex.train("Walker-v0", "amorpheus", 0, stop_at=3, **dirs[c], **kw)
+    torn = c / "ck" / "smoke" / "paper" / "Walker-v0" / "amorpheus" / "seed0" / "partial.pt"
+    torn.write_bytes(torn.read_bytes()[:1000])
+    capsys.readouterr()
+    ex.train("Walker-v0", "amorpheus", 0, resume=True, **dirs[c], **kw)
+    assert f"{torn} cannot be read" in capsys.readouterr().out
+    _same_rows(c, b)
+
+
+def test_killed_after_an_evaluation_wrote_rows_but_before_its_checkpoint(tmp_path):
+    """The rows of iteration 2 written, latest.pt still at 0 and partial.pt at 1 (the kill came in
+    between): resuming from partial.pt drops the rows past 0 and writes them again, once."""
+    kw = dict(profile="smoke", threads=1, progress=False, iterations=4)
+    a, b = tmp_path / "a", tmp_path / "b"
+    dirs = {d: dict(results_dir=d / "results", checkpoint_dir=d / "ck") for d in (a, b)}
+    ck = a / "ck" / "smoke" / "paper" / "Walker-v0" / "amorpheus" / "seed0"
+    ex.train("Walker-v0", "amorpheus", 0, stop_at=1, **dirs[a], **kw)
+    saved = {name: (ck / name).read_bytes() for name in ("latest.pt", "partial.pt", "train.json")}
+    ex.train("Walker-v0", "amorpheus", 0, stop_at=2, resume=True, **dirs[a], **kw)
+    for name, data in saved.items():
+        (ck / name).write_bytes(data)
+    ex.train("Walker-v0", "amorpheus", 0, resume=True, **dirs[a], **kw)
+    ex.train("Walker-v0", "amorpheus", 0, **dirs[b], **kw)
+    _same_rows(a, b)
+
+
+def test_a_stage_without_partial_checkpoints_stops_only_at_evaluations():
+    from hmlib.experiments.loop import Stage, check_stop_at
+
+    stage = Stage("train", "train", "train", Path("r.csv"), Path("l.pt"), Path("b.pt"), Path("s.json"),
+                  iterations=8, seed_code=1, stats_path=Path("st.csv"))
+    check_stop_at(4, stage, SMOKE)
+    with pytest.raises(ValueError, match="--stop-at 3 is not an evaluation iteration: a run checkpoints only "
+                                         "every 2 iterations"):
+        check_stop_at(3, stage, SMOKE)
+    check_stop_at(3, dataclasses.replace(stage, partial=Path("p.pt")), SMOKE)
 
 
 # ----------------------------------------------------------------------------- sweep

@@ -7,7 +7,9 @@ these, :mod:`hmlib.experiments.commands`; the grid of runs is :mod:`hmlib.sweep`
   (and at iteration 0) on every training body, deterministic (``eval_return``) and, unless
   ``eval_stochastic`` is off, with sampled actions as the paper (``eval_return_stochastic``); rows
   appended to ``<results>/train/<task>/<method>/seed<S>.csv``; checkpoints ``latest.pt`` /
-  ``best.pt`` under :func:`checkpoint_path` = ``<checkpoints>/<profile>/<robots>/<task>/<method>/seed<S>/``.
+  ``best.pt`` under :func:`checkpoint_path` = ``<checkpoints>/<profile>/<robots>/<task>/<method>/seed<S>/``,
+  and ``partial.pt`` after every iteration between evaluations (with the envs' state: a killed run
+  loses at most one iteration).
   At each evaluation the same policy is also evaluated zero-shot on the unseen bodies
   (:mod:`hmlib.zeroshot`; ``zero_shot=False`` / ``--no-zero-shot`` skips it): rows to
   ``<results>/zeroshot/...`` with the training iteration (the zero-shot curve).

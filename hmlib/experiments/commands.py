@@ -87,8 +87,8 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
                             help="continue from the latest checkpoint if there is one (a complete run is skipped)")
         parser.add_argument("--overwrite", action="store_true", help="discard this profile's checkpoint and rows")
         parser.add_argument("--stop-at", type=pos_int, default=None, metavar="N",
-                            help="pause after the evaluation and checkpoint of iteration N (a multiple of the "
-                                 "profile's evaluation interval) and export the policy there; --resume continues")
+                            help="pause after iteration N and its checkpoint, and export the policy of the last "
+                                 "evaluation; --resume continues")
     if command in ("transfer", "zeroshot"):
         parser.add_argument("--source", default="latest", choices=list(CHECKPOINT_SOURCES),
                             help="trained weights to evaluate (default latest = final)")

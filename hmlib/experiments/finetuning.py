@@ -51,7 +51,8 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     stage = Stage("finetune", "finetune", "unseen", result_path(results_dir, "transfer", task, method, seed),
                   ck / "finetune_latest.pt", ck / "finetune_best.pt", ck / "finetune.json",
                   iterations=prof.finetune_iterations, seed_code=2,
-                  stats_path=stats_path(results_dir, "transfer", task, method, seed))
+                  stats_path=stats_path(results_dir, "transfer", task, method, seed),
+                  partial=ck / "finetune_partial.pt")
     check_stop_at(stop_at, stage, prof)
     if complete_in_results(stage, results_dir, "transfer", prof, task, method, seed, robots, overwrite):
         return stage.csv_path

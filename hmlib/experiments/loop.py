@@ -3,7 +3,8 @@
 :func:`ppo_loop` iterates a :class:`hmlib.ppo.PPOTrainer`; at iteration 0 and every
 ``eval_interval`` it evaluates (:class:`Evaluation`), hands the evaluation to the recording
 (``record``, as Brax hands in ``progress_fn``: :class:`ResultsRecorder` appends the results rows
-and diagnostics and logs), then checkpoints and resets the envs. Resuming drops the stage's rows
+and diagnostics and logs), then checkpoints and resets the envs; after every iteration in between
+it checkpoints the stage's ``partial`` file with the envs' state. Resuming drops the stage's rows
 past its checkpoint, so a killed and resumed run ends with exactly the rows of an uninterrupted one.
 """
 from __future__ import annotations
@@ -42,6 +43,7 @@ class Stage:
     seed_code: int         # separates env-reset seeds of train and fine-tune
     stats_path: Path       # per-iteration PPO diagnostics (STATS_COLUMNS)
     zeroshot_path: Path | None = None  # zero-shot rows at each evaluation (train only; None: not measured)
+    partial: Path | None = None  # checkpoint after every iteration between two evaluations (None: none)
 
 
 @dataclass
@@ -122,18 +124,26 @@ def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, 
     """Evaluate at 0 (unless resumed), then iterate to ``stage.iterations``; at every boundary
     evaluate (and, with ``zero_shot`` (a :class:`hmlib.zeroshot.ZeroShot`), the unseen bodies),
     ``record`` the :class:`Evaluation` (default: a :class:`ResultsRecorder` of the stage),
-    checkpoint ``latest`` (and ``best``), write the status, log, reset the envs. ``stop_at``: pause
-    after the boundary of that iteration (see :func:`check_stop_at`), the run left resumable."""
+    checkpoint ``latest`` (and ``best``), write the status, log, reset the envs. Between boundaries
+    (where the trainer's env can hand over its state) every iteration checkpoints ``stage.partial``
+    with the envs' state and the diagnostics rows not yet written, so that a run killed between
+    evaluations loses at most one iteration. ``resume_state``: either checkpoint. ``stop_at``: pause
+    after that iteration (see :func:`check_stop_at`), the run left resumable."""
     from tqdm.auto import tqdm
 
     recorder = ResultsRecorder(stage, identity, profile)
     record = record or recorder
     seed = identity.seed
     best_mean, wall0 = -float("inf"), 0.0
+    pending: list[dict[str, Any]] = []  # diagnostics rows since the last boundary (written with its checkpoint)
     if resume_state is not None:
         trainer.load_state_dict(resume_state["trainer"])
         best_mean, wall0 = float(resume_state["best_mean"]), float(resume_state["wall_s"])
+        pending.extend(dict(r) for r in resume_state.get("pending", []))
+    last_mean = float(resume_state["eval_mean"]) if resume_state is not None else 0.0
     start = trainer.iteration
+    last_eval = int(resume_state.get("evaluated", start)) if resume_state is not None else 0
+    save_partial = stage.partial is not None and bool(getattr(trainer, "can_save_envs", False))
     t_start = time.perf_counter()
 
     def status(it: int, complete: bool, mean: float, wall_s: float) -> dict[str, Any]:
@@ -148,7 +158,10 @@ def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, 
     def wall() -> float:
         return wall0 + time.perf_counter() - t_start
 
-    pending: list[dict[str, Any]] = []  # diagnostics rows since the last boundary (written with its checkpoint)
+    def payload(it: int, complete: bool, eval_mean: float) -> dict[str, Any]:
+        return dict(identity.to_dict(), format=CHECKPOINT_FORMAT, iteration=it, complete=complete,
+                    best_mean=best_mean, eval_mean=eval_mean, wall_s=wall(), version=hmlib.__version__,
+                    trainer=trainer.state_dict())
 
     def evaluate(it: int) -> Evaluation:
         returns = evaluator.evaluate(trainer.model, trainer.obs_norm, device)  # [NB, episodes]
@@ -167,18 +180,18 @@ def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, 
         return ev
 
     def boundary(it: int) -> None:
-        nonlocal best_mean
+        nonlocal best_mean, last_mean, last_eval
         ev = evaluate(it)
         record(ev)
         is_best = ev.mean > best_mean
-        best_mean = ev.best_mean
+        best_mean, last_mean, last_eval = ev.best_mean, ev.mean, it
         complete = it >= stage.iterations
-        payload = dict(identity.to_dict(), format=CHECKPOINT_FORMAT, iteration=it, complete=complete,
-                       best_mean=best_mean, eval_mean=ev.mean, wall_s=wall(), version=hmlib.__version__,
-                       trainer=trainer.state_dict())
+        state = payload(it, complete, ev.mean)
         if is_best:
-            save_checkpoint(stage.best, payload)
-        save_checkpoint(stage.latest, payload)
+            save_checkpoint(stage.best, state)
+        save_checkpoint(stage.latest, state)
+        if stage.partial is not None:
+            stage.partial.unlink(missing_ok=True)
         write_status(stage.status, status(it, complete, ev.mean, wall()))
         bar.set_postfix(eval=f"{ev.mean:.3f}", best=f"{best_mean:.3f}")
         recorder.log(ev, wall())
@@ -191,7 +204,10 @@ def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, 
         if resume_state is None:
             boundary(0)
         elif start < stage.iterations:
-            trainer.reset_envs(derived_seed(seed, stage.seed_code, start))
+            if "envs" in resume_state:  # a checkpoint between evaluations: the envs go on
+                trainer.load_env_state(resume_state["envs"])
+            else:
+                trainer.reset_envs(derived_seed(seed, stage.seed_code, start))
         end = stage.iterations if stop_at is None else min(stop_at, stage.iterations)
         while trainer.iteration < end:
             pending.append(stats_row(trainer.iterate(), identity, stage))
@@ -199,19 +215,24 @@ def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, 
             it = trainer.iteration
             if it % profile.eval_interval == 0 or it == stage.iterations:
                 boundary(it)
+            elif save_partial:
+                save_checkpoint(stage.partial, dict(payload(it, False, last_mean), envs=trainer.env_state(),
+                                                    pending=list(pending), evaluated=last_eval))
+                write_status(stage.status, status(it, False, last_mean, wall()))
     finally:
         bar.close()
 
 
 def check_stop_at(stop_at: int | None, stage: Stage, profile: Profile) -> None:
-    """ValueError unless ``stop_at`` (None: run to the end) is an iteration with a checkpoint:
-    a multiple of ``profile.eval_interval`` or the stage's last, in 1..``stage.iterations``."""
+    """ValueError unless ``stop_at`` (None: run to the end) is an iteration with a checkpoint: any
+    in 1..``stage.iterations`` for a stage with ``partial`` checkpoints, else a multiple of
+    ``profile.eval_interval`` or the stage's last."""
     if stop_at is None:
         return
     n, every = stage.iterations, profile.eval_interval
     if not isinstance(stop_at, int) or isinstance(stop_at, bool) or not 1 <= stop_at <= n:
         raise ValueError(f"--stop-at must be an iteration in 1..{n} (the {stage.kind} run's length), got {stop_at!r}")
-    if stop_at % every and stop_at != n:
+    if stage.partial is None and stop_at % every and stop_at != n:
         raise ValueError(f"--stop-at {stop_at} is not an evaluation iteration: a run checkpoints only every "
                          f"{every} iterations (profile {profile.name}) and at its last ({n}); "
                          f"try {max(every, stop_at // every * every)}")
@@ -230,28 +251,56 @@ def stopped_early(stage: Stage, state: dict[str, Any] | None, stop_at: int | Non
 def paused_note(stage: Stage, iteration: int) -> None:
     """Say that a run paused before its end (``--stop-at``) and how to continue it."""
     if iteration < stage.iterations:
+        at = stage.partial if stage.partial is not None and stage.partial.exists() else stage.latest
         print(f"{stage.kind} paused at iteration {iteration} of {stage.iterations} (its checkpoint: "
-              f"{stage.latest}); the same command with --resume continues it")
+              f"{at}); the same command with --resume continues it")
+
+
+def newer_partial(stage: Stage, identity: RunIdentity, latest: dict[str, Any]) -> dict[str, Any]:
+    """The stage's ``partial`` checkpoint where it is past ``latest`` (the last evaluation's),
+    else ``latest``. One that cannot be read, or stands at or before ``latest``, is removed (it
+    saved only iterations that ``latest`` has, or that will run again): the run goes on from ``latest``.
+    ValueError for one of another run's config."""
+    path = stage.partial
+    if path is None or not path.exists():
+        return latest
+    try:
+        state = load_checkpoint(path)
+        iteration = int(state["iteration"])
+        ok = "envs" in state and "trainer" in state
+    except Exception as e:  # a torn or foreign file: the evaluation checkpoint still holds the run
+        print(f"{path} cannot be read ({type(e).__name__}: {e}); going on from {stage.latest}")
+        ok, iteration = False, -1
+    if ok and iteration > int(latest["iteration"]):
+        identity.check(state, path)
+        return state
+    path.unlink(missing_ok=True)
+    return latest
 
 
 def prepare_stage(stage: Stage, identity: RunIdentity, resume: bool, overwrite: bool) -> dict[str, Any] | None:
     """Decide fresh start vs resume and fix up the stage's CSVs accordingly; returns the resume
-    state (the latest checkpoint, checked against ``identity``) or None."""
+    state (the latest checkpoint, or the partial one past it, checked against ``identity``) or None."""
     profile, robots = identity.profile, identity.robots
     if overwrite:
-        for p in (stage.latest, stage.best, stage.status):
-            p.unlink(missing_ok=True)
+        for p in (stage.latest, stage.best, stage.status, stage.partial):
+            if p is not None:
+                p.unlink(missing_ok=True)
     if stage.latest.exists():
         if not resume:
             raise ValueError(f"{stage.latest} exists (a {stage.kind} run of this profile was started): pass "
                              "--resume to continue it or --overwrite to start over")
         state = load_checkpoint(stage.latest)
         identity.check(state, stage.latest)
+        state = newer_partial(stage, identity, state)
+        evaluated = int(state.get("evaluated", state["iteration"]))  # a partial one carries the rows since
         for path, columns in ((stage.csv_path, RESULT_COLUMNS), (stage.stats_path, STATS_COLUMNS),
                               (stage.zeroshot_path, RESULT_COLUMNS)):
             if path is not None:
-                drop_rows_after(path, profile, robots, int(state["iteration"]), columns)
+                drop_rows_after(path, profile, robots, evaluated, columns)
         return state
+    if stage.partial is not None:  # left by a run whose evaluation checkpoints are gone: it cannot go on
+        stage.partial.unlink(missing_ok=True)
     dropped = drop_rows_after(stage.csv_path, profile, robots, -1)
     drop_rows_after(stage.stats_path, profile, robots, -1, STATS_COLUMNS)
     if stage.zeroshot_path is not None:

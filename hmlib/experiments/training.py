@@ -29,9 +29,9 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
     ``robots``: "paper" | "hmlib" | None (the task's default: paper where it has one). ``overrides``:
     PPOConfig fields (``["node_stats=body", "lr=3e-4"]`` or a dict); the profile name recorded in
     rows and checkpoint paths then carries them (``cpu+lr=0.0003+node_stats=body``). ``stop_at``: pause
-    after the evaluation and checkpoint of that iteration (a multiple of the profile's
-    ``eval_interval``), export the policy as it stands there, and leave the run to ``resume``; its
-    rows are those an uninterrupted run has up to there."""
+    after the checkpoint of that iteration (any: between evaluations ``partial.pt`` holds the envs
+    too), export the policy of the last evaluation, and leave the run to ``resume``; its rows are
+    those an uninterrupted run has up to there."""
     from hmlib.ppo import PPOTrainer
 
     prof = run_profile(task, method, seed, profile, overrides, iterations)
@@ -42,7 +42,8 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
     stage = Stage("train", "train", "train", result_path(results_dir, "train", task, method, seed),
                   ck / "latest.pt", ck / "best.pt", ck / "train.json", iterations=prof.iterations, seed_code=1,
                   stats_path=stats_path(results_dir, "train", task, method, seed),
-                  zeroshot_path=result_path(results_dir, "zeroshot", task, method, seed) if zero_shot else None)
+                  zeroshot_path=result_path(results_dir, "zeroshot", task, method, seed) if zero_shot else None,
+                  partial=ck / "partial.pt")
     check_stop_at(stop_at, stage, prof)
     st = read_status(stage.status)
     if resume and st and st.get("complete") and stage.latest.exists():

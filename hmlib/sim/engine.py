@@ -1040,6 +1040,35 @@ class Engine:
                      self._unstable)
         return self._unstable.astype(bool)
 
+    #: the Taichi arrays that :meth:`reset` and :meth:`step` write (the rest is built once from the scenes)
+    DYNAMIC_ARRAYS: tuple[str, ...] = ("_pt", "_ss", "_bi", "_bf", "_lists", "_grid", "_gf", "_pairs", "_viol")
+    #: the host arrays that carry state from one step to the next
+    HOST_ARRAYS: tuple[str, ...] = ("pos", "vel", "_pos0", "_unstable")
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        """Copies of everything a later :meth:`step` reads that :meth:`reset` / :meth:`step` wrote:
+        the name of each array -> its values (what :meth:`set_state` restores)."""
+        out = {name: getattr(self, name).to_numpy() for name in self.DYNAMIC_ARRAYS}
+        out.update({name: getattr(self, name).copy() for name in self.HOST_ARRAYS})
+        return out
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        """Put the engine where :meth:`get_state` of an engine over the same scenes found it.
+        ValueError (the engine unchanged) for missing arrays or other shapes or dtypes."""
+        current = self.get_state()
+        for name, ref in current.items():
+            a = state.get(name)
+            if a is None:
+                raise ValueError(f"engine state lacks {name!r}")
+            a = np.asarray(a)
+            if a.shape != ref.shape or a.dtype != ref.dtype:
+                raise ValueError(f"engine state {name!r} is {a.shape} {a.dtype}, this engine's {ref.shape} "
+                                 f"{ref.dtype}: it comes from other scenes")
+        for name in self.DYNAMIC_ARRAYS:
+            getattr(self, name).from_numpy(np.ascontiguousarray(state[name]))
+        for name in self.HOST_ARRAYS:
+            getattr(self, name)[...] = state[name]
+
     def close(self) -> None:
         """Free the Taichi memory of a field-storage Engine (ndarrays are freed by the GC)."""
         tree = getattr(getattr(self, "_alloc", None), "tree", None)

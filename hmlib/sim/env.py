@@ -226,6 +226,58 @@ class VecEnv:
         self._episode_return[:] = 0.0
         return self._obs(self._core.read())
 
+    #: the entries of :meth:`get_state`
+    STATE_KEYS = frozenset({"task", "num_envs", "engine", "episode_step", "episode_return", "offsets", "robot_ref",
+                            "package_ref", "rng_version", "rng_words", "rng_gauss"})
+
+    def get_state(self) -> dict[str, Any]:
+        """Everything the next :meth:`step` depends on, as numpy arrays and plain types: the
+        engine's arrays, the episode counters and returns, the Catcher offsets and references, and
+        the per-env generators (``rng_words`` [E, 625]). :meth:`set_state` restores it."""
+        if self._core.snap is None:
+            raise RuntimeError("call reset() first")
+        core, logic = self._core, self._core.logic
+        rng = [r.getstate() for r in self._rngs]                      # (version, 625 ints, gauss_next)
+        return {
+            "task": self.task, "num_envs": self.num_envs,
+            "engine": core.engine.get_state(),
+            "episode_step": self.episode_step.copy(),
+            "episode_return": self._episode_return.copy(),
+            "offsets": core.offsets.copy(),
+            "robot_ref": logic.robot_ref.copy(),
+            "package_ref": logic.package_ref.copy(),
+            "rng_version": int(rng[0][0]),
+            "rng_words": np.array([st[1] for st in rng], dtype=np.int64),
+            "rng_gauss": [st[2] for st in rng],
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Continue from :meth:`get_state` of a VecEnv over the same task and bodies (and copies).
+        ValueError, this env unchanged, for a state of another task, env count or scenes."""
+        if state.get("task") != self.task or state.get("num_envs") != self.num_envs:
+            raise ValueError(f"the env state is of {state.get('task')!r} with {state.get('num_envs')} envs, "
+                             f"this VecEnv {self.task!r} with {self.num_envs}")
+        missing = sorted(self.STATE_KEYS - set(state))
+        if missing:
+            raise ValueError(f"the env state lacks {missing}")
+        core, logic = self._core, self._core.logic
+        arrays = {"episode_step": self.episode_step, "episode_return": self._episode_return,
+                  "offsets": core.offsets, "robot_ref": logic.robot_ref, "package_ref": logic.package_ref}
+        for name, ref in arrays.items():
+            if tuple(state[name].shape) != ref.shape:
+                raise ValueError(f"env state {name!r} has shape {tuple(state[name].shape)}, this VecEnv's "
+                                 f"{ref.shape}")
+        words = state["rng_words"]
+        if tuple(words.shape) != (self.num_envs, 625):
+            raise ValueError(f"env state 'rng_words' has shape {tuple(words.shape)}")
+        core.engine.set_state(state["engine"])
+        for name, ref in arrays.items():
+            ref[...] = np.asarray(state[name])
+        version = int(state["rng_version"])
+        for r, w, g in zip(self._rngs, np.asarray(words).tolist(), state["rng_gauss"]):
+            r.setstate((version, tuple(w), g))
+        core.read()
+
     def observe(self) -> Obs:
         """The current observation (after the last reset/step)."""
         if self._core.snap is None:
