@@ -621,6 +621,21 @@ def test_killed_after_an_evaluation_wrote_rows_but_before_its_checkpoint(tmp_pat
     _same_rows(a, b)
 
 
+def test_resuming_at_another_thread_count_says_so(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("HMLIB_THREADS", "1")  # train sets it; restored after the test
+    kw = dict(profile="smoke", progress=False, iterations=2, results_dir=tmp_path / "results",
+              checkpoint_dir=tmp_path / "ck")
+    ex.train("Walker-v0", "amorpheus", 0, stop_at=1, threads=1, **kw)
+    ck = tmp_path / "ck" / "smoke" / "paper" / "Walker-v0" / "amorpheus" / "seed0" / "partial.pt"
+    assert storage.load_checkpoint(ck)["torch_threads"] == 1
+    capsys.readouterr()
+    try:
+        ex.train("Walker-v0", "amorpheus", 0, resume=True, threads=2, **kw)
+    finally:
+        torch.set_num_threads(1)
+    assert "train resumes at 2 torch threads, its checkpoint ran at 1" in capsys.readouterr().out
+
+
 def test_a_stage_without_partial_checkpoints_stops_only_at_evaluations():
     from hmlib.experiments.loop import Stage, check_stop_at
 

@@ -129,6 +129,7 @@ def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, 
     with the envs' state and the diagnostics rows not yet written, so that a run killed between
     evaluations loses at most one iteration. ``resume_state``: either checkpoint. ``stop_at``: pause
     after that iteration (see :func:`check_stop_at`), the run left resumable."""
+    import torch
     from tqdm.auto import tqdm
 
     recorder = ResultsRecorder(stage, identity, profile)
@@ -140,6 +141,7 @@ def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, 
         trainer.load_state_dict(resume_state["trainer"])
         best_mean, wall0 = float(resume_state["best_mean"]), float(resume_state["wall_s"])
         pending.extend(dict(r) for r in resume_state.get("pending", []))
+        warn_if_other_threads(resume_state, stage)
     last_mean = float(resume_state["eval_mean"]) if resume_state is not None else 0.0
     start = trainer.iteration
     last_eval = int(resume_state.get("evaluated", start)) if resume_state is not None else 0
@@ -161,7 +163,7 @@ def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, 
     def payload(it: int, complete: bool, eval_mean: float) -> dict[str, Any]:
         return dict(identity.to_dict(), format=CHECKPOINT_FORMAT, iteration=it, complete=complete,
                     best_mean=best_mean, eval_mean=eval_mean, wall_s=wall(), version=hmlib.__version__,
-                    trainer=trainer.state_dict())
+                    torch_threads=torch.get_num_threads(), trainer=trainer.state_dict())
 
     def evaluate(it: int) -> Evaluation:
         returns = evaluator.evaluate(trainer.model, trainer.obs_norm, device)  # [NB, episodes]
@@ -221,6 +223,19 @@ def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, 
                 write_status(stage.status, status(it, False, last_mean, wall()))
     finally:
         bar.close()
+
+
+def warn_if_other_threads(state: dict[str, Any], stage: Stage) -> None:
+    """Say so when a run resumes at another torch thread count than its checkpoint's: the sums
+    of a matmul's backward pass split differently, so from here its numbers differ in the last
+    bits from those of a run kept at one count (the rows stay a valid run, not a bitwise replay)."""
+    import torch
+
+    before = state.get("torch_threads")
+    if before is not None and int(before) != torch.get_num_threads():
+        print(f"note: {stage.kind} resumes at {torch.get_num_threads()} torch threads, its checkpoint ran at "
+              f"{int(before)}; from here its numbers differ in the last bits from a run kept at {int(before)} "
+              f"(--threads {int(before)} keeps them)")
 
 
 def check_stop_at(stop_at: int | None, stage: Stage, profile: Profile) -> None:
