@@ -634,6 +634,8 @@ def test_resuming_at_another_thread_count_says_so(tmp_path, capsys, monkeypatch)
     finally:
         torch.set_num_threads(1)
     assert "train resumes at 2 torch threads, its checkpoint ran at 1" in capsys.readouterr().out
+    (policy_file,) = (tmp_path / "results" / "policies").rglob("seed0.pt")
+    assert "torch_threads" not in torch.load(policy_file, weights_only=True)["identity"]  # run state, not identity
 
 
 def test_a_stage_without_partial_checkpoints_stops_only_at_evaluations():
