@@ -55,7 +55,7 @@ KIND = "hmlib-policy"
 EVAL_SEED = 20240801  # evaluation envs' reset seed (fixed: Catcher offsets per episode index)
 #: checkpoint keys that are run state, not identity (everything else of a checkpoint is identity)
 NON_IDENTITY_KEYS = frozenset({"trainer", "bodies", "format", "iteration", "complete", "best_mean", "eval_mean",
-                               "wall_s", "version", "torch_threads", "envs", "pending", "evaluated"})
+                               "wall_s", "version", "torch_threads", "envs", "pending"})
 _REQUIRED = ("task", "method", "seed", "profile", "phase", "iteration", "env_steps", "global_dim",
              "model_overrides", "identity", "train_bodies", "unseen_bodies", "actor", "actor_dtype", "obs_norm")
 _DTYPES = ("bfloat16", "float16", "float32")

@@ -549,13 +549,9 @@ def test_stop_at_pauses_at_a_checkpoint_and_resumes_to_identical_rows(tmp_path, 
     ex.train("Walker-v0", "amorpheus", 0, resume=True, **dirs[a], **kw)
     assert P.load(policy_file).iteration == 6
     ex.train("Walker-v0", "amorpheus", 0, **dirs[b], **kw)
-    for kind, drop in (("train", ("wall_s",)), ("zeroshot", ("wall_s",))):
-        got, want = ([{k: v for k, v in r.items() if k not in drop}
-                      for r in _rows(storage.result_path(d / "results", kind, "Walker-v0", "amorpheus", 0))] for d in (a, b))
-        assert len(want) > 0 and got == want, kind
-    got, want = ([{k: v for k, v in r.items() if k not in ("rollout_s", "update_s")}
-                  for r in _rows(storage.stats_path(d / "results", "train", "Walker-v0", "amorpheus", 0))] for d in (a, b))
-    assert [int(r["iteration"]) for r in got] == list(range(1, 7)) and got == want
+    _same_rows(a, b)
+    stats = storage.stats_path(a / "results", "train", "Walker-v0", "amorpheus", 0)
+    assert [int(r["iteration"]) for r in _rows(stats)] == list(range(1, 7))
 
 
 def _same_rows(a: Path, b: Path) -> None:

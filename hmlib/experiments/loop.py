@@ -144,7 +144,6 @@ def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, 
         warn_if_other_threads(resume_state, stage)
     last_mean = float(resume_state["eval_mean"]) if resume_state is not None else 0.0
     start = trainer.iteration
-    last_eval = int(resume_state.get("evaluated", start)) if resume_state is not None else 0
     save_partial = stage.partial is not None and bool(getattr(trainer, "can_save_envs", False))
     t_start = time.perf_counter()
 
@@ -182,11 +181,11 @@ def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, 
         return ev
 
     def boundary(it: int) -> None:
-        nonlocal best_mean, last_mean, last_eval
+        nonlocal best_mean, last_mean
         ev = evaluate(it)
         record(ev)
         is_best = ev.mean > best_mean
-        best_mean, last_mean, last_eval = ev.best_mean, ev.mean, it
+        best_mean, last_mean = ev.best_mean, ev.mean
         complete = it >= stage.iterations
         state = payload(it, complete, ev.mean)
         if is_best:
@@ -219,7 +218,7 @@ def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, 
                 boundary(it)
             elif save_partial:
                 save_checkpoint(stage.partial, dict(payload(it, False, last_mean), envs=trainer.env_state(),
-                                                    pending=list(pending), evaluated=last_eval))
+                                                    pending=list(pending)))
                 write_status(stage.status, status(it, False, last_mean, wall()))
     finally:
         bar.close()
@@ -308,7 +307,8 @@ def prepare_stage(stage: Stage, identity: RunIdentity, resume: bool, overwrite: 
         state = load_checkpoint(stage.latest)
         identity.check(state, stage.latest)
         state = newer_partial(stage, identity, state)
-        evaluated = int(state.get("evaluated", state["iteration"]))  # a partial one carries the rows since
+        # a partial checkpoint carries the diagnostics rows since the last evaluation, one per iteration
+        evaluated = int(state["iteration"]) - len(state.get("pending", ()))
         for path, columns in ((stage.csv_path, RESULT_COLUMNS), (stage.stats_path, STATS_COLUMNS),
                               (stage.zeroshot_path, RESULT_COLUMNS)):
             if path is not None:

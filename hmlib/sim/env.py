@@ -226,9 +226,17 @@ class VecEnv:
         self._episode_return[:] = 0.0
         return self._obs(self._core.read())
 
+    #: the arrays of :meth:`get_state` that are this VecEnv's own (see :meth:`_state_arrays`)
+    STATE_ARRAYS = ("episode_step", "episode_return", "offsets", "robot_ref", "package_ref")
     #: the entries of :meth:`get_state`
-    STATE_KEYS = frozenset({"task", "num_envs", "engine", "episode_step", "episode_return", "offsets", "robot_ref",
-                            "package_ref", "rng_version", "rng_words", "rng_gauss"})
+    STATE_KEYS = frozenset(STATE_ARRAYS) | {"task", "num_envs", "engine", "rng_version", "rng_words", "rng_gauss"}
+
+    def _state_arrays(self) -> dict[str, np.ndarray]:
+        """:data:`STATE_ARRAYS` -> the live arrays they name (episode counters and returns, Catcher
+        offsets and orientation references)."""
+        core = self._core
+        return {"episode_step": self.episode_step, "episode_return": self._episode_return,
+                "offsets": core.offsets, "robot_ref": core.logic.robot_ref, "package_ref": core.logic.package_ref}
 
     def get_state(self) -> dict[str, Any]:
         """Everything the next :meth:`step` depends on, as numpy arrays and plain types: the
@@ -236,16 +244,11 @@ class VecEnv:
         the per-env generators (``rng_words`` [E, 625]). :meth:`set_state` restores it."""
         if self._core.snap is None:
             raise RuntimeError("call reset() first")
-        core, logic = self._core, self._core.logic
         rng = [r.getstate() for r in self._rngs]                      # (version, 625 ints, gauss_next)
         return {
             "task": self.task, "num_envs": self.num_envs,
-            "engine": core.engine.get_state(),
-            "episode_step": self.episode_step.copy(),
-            "episode_return": self._episode_return.copy(),
-            "offsets": core.offsets.copy(),
-            "robot_ref": logic.robot_ref.copy(),
-            "package_ref": logic.package_ref.copy(),
+            "engine": self._core.engine.get_state(),
+            **{name: a.copy() for name, a in self._state_arrays().items()},
             "rng_version": int(rng[0][0]),
             "rng_words": np.array([st[1] for st in rng], dtype=np.int64),
             "rng_gauss": [st[2] for st in rng],
@@ -260,9 +263,7 @@ class VecEnv:
         missing = sorted(self.STATE_KEYS - set(state))
         if missing:
             raise ValueError(f"the env state lacks {missing}")
-        core, logic = self._core, self._core.logic
-        arrays = {"episode_step": self.episode_step, "episode_return": self._episode_return,
-                  "offsets": core.offsets, "robot_ref": logic.robot_ref, "package_ref": logic.package_ref}
+        arrays = self._state_arrays()
         for name, ref in arrays.items():
             if tuple(state[name].shape) != ref.shape:
                 raise ValueError(f"env state {name!r} has shape {tuple(state[name].shape)}, this VecEnv's "
@@ -270,13 +271,13 @@ class VecEnv:
         words = state["rng_words"]
         if tuple(words.shape) != (self.num_envs, 625):
             raise ValueError(f"env state 'rng_words' has shape {tuple(words.shape)}")
-        core.engine.set_state(state["engine"])
+        self._core.engine.set_state(state["engine"])
         for name, ref in arrays.items():
             ref[...] = np.asarray(state[name])
         version = int(state["rng_version"])
         for r, w, g in zip(self._rngs, np.asarray(words).tolist(), state["rng_gauss"]):
             r.setstate((version, tuple(w), g))
-        core.read()
+        self._core.read()
 
     def observe(self) -> Obs:
         """The current observation (after the last reset/step)."""
