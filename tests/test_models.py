@@ -560,3 +560,34 @@ def test_metamorph_ablation_options_set_the_init_and_the_mask():
         assert lp.shape == ent.shape == v.shape == (3,) and torch.isfinite(lp).all()
     with pytest.raises(ValueError, match="embed_bias must be one of zero, default"):
         build("metamorph", 2, embed_bias="kaiming")
+
+
+@pytest.mark.parametrize("method, n_layers", [("metamorph", 5), ("amorpheus", 3)])
+def test_identical_layers_start_as_copies_and_then_learn_apart(method, n_layers):
+    """``identical_layers=True``: every block of actor and critic starts with the first block's
+    weights (as nn.TransformerEncoder's deep copies), in its own tensors, so training moves each
+    block on its own; the default draws each block apart. Shapes and outputs stay those of the model."""
+    def blocks_equal(net):
+        first = net.layers[0].state_dict()
+        return [all(torch.equal(first[k], v) for k, v in blk.state_dict().items()) for blk in net.layers[1:]]
+
+    torch.manual_seed(0)
+    base = build(method, 2)
+    torch.manual_seed(0)
+    same = build(method, 2, identical_layers=True)
+    for net in (same.actor, same.critic):
+        assert len(net.layers) == n_layers and all(blocks_equal(net))
+        assert net.layers[0].qkv.weight.data_ptr() != net.layers[1].qkv.weight.data_ptr()
+    assert not any(blocks_equal(base.actor)) and not any(blocks_equal(base.critic))
+    g = same.graphs(_bodies()[:3])
+    nodes, glob = _inputs(3)
+    for prec in ("bf16", "fp32"):
+        same.set_precision(prec)
+        lp, _, v = same.evaluate_actions(nodes, glob, g, torch.zeros(3, 25))
+        assert lp.shape == v.shape == (3,) and torch.isfinite(lp).all() and torch.isfinite(v).all()
+    (v.pow(2).mean() - lp.mean()).backward()
+    with torch.no_grad():
+        for p in same.parameters():
+            if p.grad is not None:
+                p -= 0.1 * p.grad
+    assert not any(blocks_equal(same.actor))

@@ -7,6 +7,7 @@ the original code.
 """
 from __future__ import annotations
 
+import copy
 import math
 
 import torch
@@ -81,13 +82,17 @@ class TransformerNet(nn.Module):
     "decoder": MLP_g(globals) joined before the decoder (MetaMorph). Options the paper's code
     differs in (``--set model.<option>=...``): ``pos_std`` (position-embedding init std; the
     paper's code and the original MetaMorph use 1.0), ``mask_empty`` (False: empty cells take part
-    as keys), ``embed_bias`` ("default": PyTorch's Linear bias init instead of zeros)."""
+    as keys), ``embed_bias`` ("default": PyTorch's Linear bias init instead of zeros),
+    ``identical_layers`` (True: every block starts as a copy of the first, as the layers of
+    PyTorch's ``nn.TransformerEncoder``, which the paper's code and the original MetaMorph
+    deep-copy from one layer; False: each block drawn on its own)."""
 
     def __init__(self, global_dim: int, node_dim: int = 8, d_model: int = 128, heads: int = 2,
                  n_layers: int = 3, ff: int = 256, dropout: float = 0.0, global_mode: str = "input",
                  pos_embedding: bool = False, pos_std: float = 0.02, mask_empty: bool = False,
                  final_norm: bool = True, global_hidden: tuple[int, ...] = (64, 64),
-                 decoder_hidden: tuple[int, ...] = (), type_embedding: bool = False, embed_bias: str = "zero"):
+                 decoder_hidden: tuple[int, ...] = (), type_embedding: bool = False, embed_bias: str = "zero",
+                 identical_layers: bool = False):
         super().__init__()
         if global_mode not in ("input", "decoder"):
             raise ValueError(f"global_mode must be 'input' or 'decoder', got {global_mode!r}")
@@ -98,7 +103,11 @@ class TransformerNet(nn.Module):
         if self.types is not None:
             nn.init.normal_(self.types.weight, 0.0, 0.02)
         self.drop = nn.Dropout(dropout)
-        self.layers = nn.ModuleList(Block(d_model, heads, ff, dropout) for _ in range(n_layers))
+        if identical_layers:
+            first = Block(d_model, heads, ff, dropout)
+            self.layers = nn.ModuleList([first] + [copy.deepcopy(first) for _ in range(n_layers - 1)])
+        else:
+            self.layers = nn.ModuleList(Block(d_model, heads, ff, dropout) for _ in range(n_layers))
         self.norm = LayerNorm(d_model) if final_norm else None
         if global_mode == "decoder":
             self.glob = mlp([global_dim, *global_hidden], final_act=True)
