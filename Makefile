@@ -43,9 +43,11 @@ test: setup ## run the test suite (fails when no test ran)
 smoke: setup ## the whole chain at the smoke profile (minutes); same variables as reproduce
 	$(MAKE) reproduce PROFILE=smoke
 
-reproduce: setup ## print the plan, run what the results lack at PROFILE (EXECUTOR, DEVICE, ROBOTS), then every notebook
+reproduce: setup ## print the plan, run what the results lack at PROFILE (EXECUTOR, DEVICE, ROBOTS), then every notebook and figure
 	$(SWEEP)
 	$(PY) -m hmlib notebooks --profile $(PROFILE) --run $(NB_ONLY) $(ROBOTS_OPT)
+	$(PY) -m hmlib fidelity --all
+	$(PY) -m hmlib readme
 
 plan: setup ## print what reproduce would run and its estimated hours, run nothing
 	$(SWEEP) --dry-run
@@ -58,10 +60,11 @@ status: setup ## per chain: done / running / failed (with its log) / not started
 
 figures: setup ## regenerate every figure, table and README's results block from results/ only (no training); NB=01 for one notebook
 	$(PY) -m hmlib notebooks --profile $(PROFILE) $(NB_ONLY) $(ROBOTS_OPT)
+	$(PY) -m hmlib fidelity --all
 	$(PY) -m hmlib readme
 
-fidelity: setup ## Walker-v0 HM-D (paper robots) per iteration against the paper, with its ablations (figures/fidelity_*)
-	$(PY) -m hmlib fidelity --task Walker-v0 --method hm-d --robots paper --profiles cpu cpu+node_stats=kind cpu+model.pos_std=1.0
+fidelity: setup ## only the runs and their ablations per iteration against the paper (figures/fidelity_*; hmlib/fidelity.py lists them)
+	$(PY) -m hmlib fidelity --all
 
 clean: ## remove caches (keeps results/, figures/, executed notebooks and checkpoints/)
 	rm -rf .pytest_cache

@@ -10,6 +10,8 @@ interpolated between its points, which are 50 iterations apart) and writes
 ``figures/fidelity_<task>_<method>.md``. The last line printed is one JSON object: per profile and
 seed, the mean returns (both metrics) at every evaluation, the paper's value there, the gate, and
 the PPO diagnostics of the iterations before each evaluation (``results/stats/``, when the run wrote them).
+``--all`` makes every comparison of :data:`COMPARISONS` that has rows (``make figures``), and its
+last line lists them.
 
 Only profiles whose iteration is the paper's (``cpu``, ``paper`` and their ablations) are compared
 per iteration; reduced profiles (``smoke``, ``quick``) are refused. The gate: at
@@ -141,6 +143,18 @@ def plot_fidelity(cv: pd.DataFrame, paper: pd.DataFrame, task: str, method: str,
     return fig
 
 
+#: The comparisons ``--all`` (``make figures``, ``make fidelity``) regenerates: (task, method,
+#: robot set, profiles: the run and its ablations). A profile without rows is left out of its
+#: figure; a comparison without any rows is skipped, and says so.
+COMPARISONS: tuple[tuple[str, str, str, tuple[str, ...]], ...] = (
+    ("Walker-v0", "hm-d", "paper", ("cpu", "cpu+node_stats=kind", "cpu+model.pos_std=1.0")),
+    ("Walker-v0", "metamorph", "paper", ("cpu", "cpu+model.pos_std=1.0", "cpu+model.embed_bias=default",
+                                         "cpu+empty_inputs=paper+model.mask_empty=False",
+                                         "cpu+model.identical_layers=True", "cpu+precision=fp32")),
+    ("Pusher-v0", "hm-d", "paper", ("cpu",)),
+)
+
+
 def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--task", default="Walker-v0")
     parser.add_argument("--method", default="hm-d")
@@ -148,45 +162,57 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--profiles", nargs="+", default=["cpu", "cpu+node_stats=kind"],
                         help="profiles to compare (the paper's iteration: cpu, paper and their --set ablations)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="seeds (default: all found)")
+    parser.add_argument("--all", action="store_true",
+                        help="every comparison of hmlib.fidelity.COMPARISONS that has rows (ignores --task, "
+                             "--method, --robots, --profiles)")
     parser.add_argument("--results-dir", default="results")
     parser.add_argument("--figures-dir", default="figures")
 
 
-def run(args: argparse.Namespace) -> int:
+def canonical_profiles(names: Sequence[str]) -> list[str]:
+    """The names the rows carry (``cpu+lr=1e-4`` is ``cpu``), in order, without repeats; ValueError
+    for an unknown profile, a bad override or a reduced profile (its iterations are not the paper's)."""
+    from hmlib.config import get_profile
+
+    canonical = []
+    for name in names:
+        canonical.append(get_profile(name).name)
+        if base_profile_name(name) in REDUCED_PROFILES:
+            raise ValueError(f"{name!r} is a reduced profile; its iterations are not the paper's "
+                             f"(compare cpu, paper or their ablations)")
+    return list(dict.fromkeys(canonical))
+
+
+def compare(task: str, method: str, robots: str, profiles: Sequence[str], seeds: Sequence[int] | None = None,
+            results_dir: str | Path = "results", figures_dir: str | Path = "figures") -> dict[str, Any]:
+    """One comparison: writes ``figures/fidelity_<task>_<method>.{png,svg,md}``, prints the markdown
+    table and returns the JSON summary (see the module docstring). ValueError where ``profiles``
+    have no training rows of ``task`` x ``method`` x ``robots``."""
     from hmlib.config import get_profile
     from hmlib.figures import save_figure
 
-    canonical = []
-    for name in args.profiles:
-        canonical.append(get_profile(name).name)  # unknown profile or bad override: a clear error
-        if base_profile_name(name) in REDUCED_PROFILES:
-            raise SystemExit(f"fidelity: {name!r} is a reduced profile; its iterations are not the paper's "
-                             f"(compare cpu, paper or their ablations)")
-    args.profiles = list(dict.fromkeys(canonical))  # cpu+lr=1e-4 is cpu: the names the rows carry
-    df = read_results(args.results_dir, "train", [args.task], [args.method], seeds=args.seeds, robots=args.robots)
-    cv = variant_curves(df, args.profiles)
+    profiles = canonical_profiles(profiles)
+    df = read_results(results_dir, "train", [task], [method], seeds=seeds, robots=robots)
+    cv = variant_curves(df, profiles)
     if cv.empty:
-        raise SystemExit(f"fidelity: no training rows of {args.profiles} for {args.task} {args.method} "
-                         f"({args.robots} robots) under {args.results_dir}")
-    paper = paper_curve(args.task, args.method)
+        raise ValueError(f"no training rows of {profiles} for {task} {method} ({robots} robots) under {results_dir}")
+    paper = paper_curve(task, method)
     table = fidelity_table(cv, paper)
-    stem = f"fidelity_{args.task}_{args.method}"
-    fig = plot_fidelity(cv, paper, args.task, args.method,
-                        title=f"{args.task} {args.method} ({args.robots} robots): our runs against the paper's")
-    written = save_figure(fig, args.figures_dir, stem)
+    stem = f"fidelity_{task}_{method}"
+    fig = plot_fidelity(cv, paper, task, method, title=f"{task} {method} ({robots} robots): our runs against the paper's")
+    written = save_figure(fig, figures_dir, stem)
     shown = table.drop(columns=["env_steps"])
-    seeds = sorted(int(x) for x in set(cv["seed"]))
-    stats = pd.concat([read_stats(args.results_dir, "train", args.task, args.method, sd) for sd in seeds],
-                      ignore_index=True)
-    diag = diagnostics_by_block(stats, args.profiles, args.robots, get_profile(args.profiles[0]).eval_interval)
+    found = sorted(int(x) for x in set(cv["seed"]))
+    stats = pd.concat([read_stats(results_dir, "train", task, method, sd) for sd in found], ignore_index=True)
+    diag = diagnostics_by_block(stats, profiles, robots, get_profile(profiles[0]).eval_interval)
     text = to_markdown(shown, digits=3)
     if len(diag):
         text += ("\n\nPPO diagnostics, means over the iterations since the previous evaluation "
                  "(results/stats/):\n\n" + to_markdown(diag, digits=4))
-    Path(args.figures_dir).mkdir(parents=True, exist_ok=True)
-    (Path(args.figures_dir) / f"{stem}.md").write_text(text + "\n")
+    Path(figures_dir).mkdir(parents=True, exist_ok=True)
+    (Path(figures_dir) / f"{stem}.md").write_text(text + "\n")
     print(text)
-    out: dict[str, Any] = {"task": args.task, "method": args.method, "robots": args.robots, "runs": []}
+    out: dict[str, Any] = {"task": task, "method": method, "robots": robots, "runs": []}
     for (profile, seed), r in table.groupby(["profile", "seed"], sort=True):
         out["runs"].append({
             "profile": profile, "seed": int(seed), "iterations": [int(i) for i in r["iteration"]],
@@ -197,5 +223,28 @@ def run(args: argparse.Namespace) -> int:
             "diagnostics": diag[(diag["profile"] == profile) & (diag["seed"] == seed)]
             .drop(columns=["profile", "seed"]).round(5).to_dict(orient="list")})
     out["figures"] = [str(p) for p in written]
-    print(json.dumps(out))
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    if not args.all:
+        try:
+            out = compare(args.task, args.method, args.robots, args.profiles, args.seeds, args.results_dir,
+                          args.figures_dir)
+        except ValueError as e:
+            raise SystemExit(f"fidelity: {e}")
+        print(json.dumps(out))
+        return 0
+    done, skipped = [], []
+    for task, method, robots, profiles in COMPARISONS:
+        try:
+            out = compare(task, method, robots, profiles, args.seeds, args.results_dir, args.figures_dir)
+        except ValueError as e:
+            if "no training rows" not in str(e):
+                raise SystemExit(f"fidelity: {e}")
+            print(f"fidelity: {task} {method}: skipped ({e})")
+            skipped.append(f"{task} {method}")
+            continue
+        done.append(out)
+    print(json.dumps({"comparisons": done, "skipped": skipped}))
     return 0

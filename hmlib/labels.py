@@ -20,6 +20,7 @@ OVERRIDE_LABELS: dict[str, str] = {
     "model.mask_empty=False": "empty cells not masked",
     "empty_inputs=paper": "empty cells carry -COM (the paper's inputs)",
     "model.embed_bias=default": "PyTorch's embedding bias init",
+    "model.identical_layers=True": "blocks start as copies of the first",
 }
 
 

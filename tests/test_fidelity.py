@@ -102,3 +102,23 @@ def test_command_refuses_reduced_or_unknown_profiles(tmp_path, argv, message):
 def test_command_without_rows_says_so(tmp_path):
     with pytest.raises(SystemExit, match="no training rows"):
         main(["fidelity", "--results-dir", str(tmp_path), "--figures-dir", str(tmp_path / "fig")])
+
+
+def test_the_listed_comparisons_name_profiles_as_their_rows_do():
+    for task, method, robots, profiles in FD.COMPARISONS:
+        assert FD.canonical_profiles(profiles) == list(profiles), (task, method)
+
+
+def test_all_makes_every_comparison_with_rows_and_skips_the_rest(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(FD, "COMPARISONS", (("Walker-v0", "hm-d", "paper", ("cpu", "cpu+model.pos_std=1.0")),
+                                            ("Walker-v0", "metamorph", "paper", ("cpu",))))
+    _write(tmp_path / "res", _run_rows("cpu", 0, {0: (0.0, 0.1), 10: (0.4, 0.9)}))
+    assert main(["fidelity", "--all", "--results-dir", str(tmp_path / "res"), "--figures-dir", str(tmp_path / "fig")]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    out = json.loads(lines[-1])
+    assert [(c["task"], c["method"]) for c in out["comparisons"]] == [("Walker-v0", "hm-d")]
+    assert [r["profile"] for r in out["comparisons"][0]["runs"]] == ["cpu"]       # a profile without rows left out
+    assert out["skipped"] == ["Walker-v0 metamorph"] and any("metamorph: skipped" in ln for ln in lines)
+    assert (tmp_path / "fig" / "fidelity_Walker-v0_hm-d.png").is_file()
+    assert not (tmp_path / "fig" / "fidelity_Walker-v0_metamorph.png").exists()
+
