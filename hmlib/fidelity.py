@@ -183,11 +183,15 @@ def canonical_profiles(names: Sequence[str]) -> list[str]:
     return list(dict.fromkeys(canonical))
 
 
+class NoRows(ValueError):
+    """A comparison whose profiles have no training rows."""
+
+
 def compare(task: str, method: str, robots: str, profiles: Sequence[str], seeds: Sequence[int] | None = None,
             results_dir: str | Path = "results", figures_dir: str | Path = "figures") -> dict[str, Any]:
     """One comparison: writes ``figures/fidelity_<task>_<method>.{png,svg,md}``, prints the markdown
-    table and returns the JSON summary (see the module docstring). ValueError where ``profiles``
-    have no training rows of ``task`` x ``method`` x ``robots``."""
+    table and returns the JSON summary (see the module docstring). :class:`NoRows` where
+    ``profiles`` have no training rows of ``task`` x ``method`` x ``robots``; ValueError for a bad profile."""
     from hmlib.config import get_profile
     from hmlib.figures import save_figure
 
@@ -195,7 +199,7 @@ def compare(task: str, method: str, robots: str, profiles: Sequence[str], seeds:
     df = read_results(results_dir, "train", [task], [method], seeds=seeds, robots=robots)
     cv = variant_curves(df, profiles)
     if cv.empty:
-        raise ValueError(f"no training rows of {profiles} for {task} {method} ({robots} robots) under {results_dir}")
+        raise NoRows(f"no training rows of {profiles} for {task} {method} ({robots} robots) under {results_dir}")
     paper = paper_curve(task, method)
     table = fidelity_table(cv, paper)
     stem = f"fidelity_{task}_{method}"
@@ -239,9 +243,7 @@ def run(args: argparse.Namespace) -> int:
     for task, method, robots, profiles in COMPARISONS:
         try:
             out = compare(task, method, robots, profiles, args.seeds, args.results_dir, args.figures_dir)
-        except ValueError as e:
-            if "no training rows" not in str(e):
-                raise SystemExit(f"fidelity: {e}")
+        except NoRows as e:
             print(f"fidelity: {task} {method}: skipped ({e})")
             skipped.append(f"{task} {method}")
             continue

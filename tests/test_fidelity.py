@@ -121,4 +121,3 @@ def test_all_makes_every_comparison_with_rows_and_skips_the_rest(tmp_path, capsy
     assert out["skipped"] == ["Walker-v0 metamorph"] and any("metamorph: skipped" in ln for ln in lines)
     assert (tmp_path / "fig" / "fidelity_Walker-v0_hm-d.png").is_file()
     assert not (tmp_path / "fig" / "fidelity_Walker-v0_metamorph.png").exists()
-
