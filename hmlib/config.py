@@ -165,10 +165,26 @@ class Profile:
     eval_max_steps: int | None = None
     """Cap on evaluation episode length (None: the task's episode limit)."""
     model_overrides: dict[str, Any] = field(default_factory=dict)
-    """Keyword overrides passed to :func:`hmlib.models.build` (empty: the paper's sizes)."""
+    """Keyword overrides passed to :func:`hmlib.models.build` (empty: the paper's sizes); they apply
+    to every method and over :attr:`method_model_defaults`."""
+    method_model_defaults: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """This protocol's own model options per method (method -> :func:`hmlib.models.build` keywords),
+    for a setting that belongs to one method's protocol only. A run folds its method's entry into
+    ``model_overrides`` (:meth:`for_method`), so its checkpoints record what its network was built
+    with and a changed entry shows as a changed configuration (``python -m hmlib relabel
+    --methods``). Profile names do not depend on the method: ``--set model.<option>=<value>`` is named
+    even where it equals a method's entry."""
     threads: int = 2
     """Default threads when env HMLIB_THREADS is unset: of one run for train/transfer/attention;
     in total for sweep, which gives each of its workers max(1, threads // workers)."""
+
+    def for_method(self, method: str) -> "Profile":
+        """This profile as a run of ``method`` uses it: its :attr:`method_model_defaults` entry for
+        ``method`` under :attr:`model_overrides`, no per-method table left (idempotent)."""
+        if not self.method_model_defaults:
+            return self
+        own = self.method_model_defaults.get(method, {})
+        return dataclasses.replace(self, model_overrides={**own, **self.model_overrides}, method_model_defaults={})
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (nested PPO config) for checkpoints and logs."""

@@ -1,6 +1,6 @@
 """Give runs the profile name that means their configuration, after a profile's settings change.
 
-``python -m hmlib relabel --from cpu --to cpu+node_stats=kind [--dry-run]``
+``python -m hmlib relabel --from cpu --to cpu+node_stats=kind [--methods metamorph amorpheus] [--dry-run]``
 
 When a base profile's setting changes in :mod:`hmlib.config` (say ``cpu``'s observation statistics
 go from ``kind`` to ``body``), the rows and checkpoints made under the old name describe another
@@ -13,9 +13,13 @@ configuration than the name now means. ``relabel`` renames such a profile everyw
   ``.pt`` checkpoint and ``.json`` status;
 - ``<results>/policies/<from>/`` -> ``<results>/policies/<to>/`` and the names inside each policy file.
 
+``--methods`` limits all of it to those methods' runs (a change of one method's model options,
+:attr:`hmlib.config.Profile.method_model_defaults`); the other methods keep the name.
+
 It first checks, and changes nothing when a check fails: ``to`` is a profile's canonical name
 under the current code; each checkpoint's recorded configuration (name and iteration count aside)
-equals the configuration ``to`` means now, so the new name is true; nothing of ``to`` exists yet.
+equals the configuration ``to`` means now for its method, so the new name is true; nothing of ``to``
+exists yet for those methods.
 Without checkpoints (a fresh clone holds only rows) the configuration cannot be checked: the command
 then refuses unless ``--trust-rows`` is given. The last line printed is a JSON summary.
 """
@@ -24,10 +28,9 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -46,10 +49,42 @@ class Plan:
     problems: list[str] = field(default_factory=list)
 
 
-def _csv_files(results_dir: Path) -> list[Path]:
+def _csv_files(results_dir: Path, methods: Sequence[str] | None) -> list[Path]:
+    """Every ``<kind>/<task>/<method>/seed<S>.csv`` of ``methods`` (None: all)."""
     roots = [results_dir / k for k in ("train", "transfer", "zeroshot", "attention")]
     roots += [results_dir / "stats" / k for k in ("train", "transfer")]
-    return sorted(p for r in roots if r.is_dir() for p in r.glob("*/*/seed*.csv"))
+    return sorted(p for r in roots if r.is_dir() for p in r.glob("*/*/seed*.csv")
+                  if methods is None or p.parent.name in methods)
+
+
+#: where the method is in a file's path under its tree: checkpoints and policies are
+#: ``<robots>/<task>/<method>/...``, attention results ``<task>/<method>/seed<S>.npz``
+_RUN_METHOD_PART, _ATTENTION_METHOD_PART = 2, 1
+
+
+def _run_files(root: Path, pattern: str, methods: Sequence[str] | None, part: int = _RUN_METHOD_PART) -> list[Path]:
+    """The files matching ``pattern`` under ``root`` of ``methods``' runs (None: all)."""
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.rglob(pattern) if p.is_file()
+                  and (methods is None or (len(p.relative_to(root).parts) > part + 1
+                                           and p.relative_to(root).parts[part] in methods)))
+
+
+def _of(methods: Sequence[str] | None) -> str:
+    return "" if methods is None else f"{', '.join(methods)} "
+
+
+def check_methods(methods: Sequence[str] | None) -> list[str] | None:
+    """``methods`` as a list (None: every method); ValueError naming the known ones."""
+    from hmlib import ALL_METHODS
+
+    if methods is None:
+        return None
+    bad = [m for m in methods if m not in ALL_METHODS]
+    if bad or not methods:
+        raise ValueError(f"unknown method(s) {bad or methods!r} for --methods; known: {', '.join(ALL_METHODS)}")
+    return list(methods)
 
 
 def _profiles_in(path: Path) -> set[str]:
@@ -63,8 +98,10 @@ def _comparable(config: dict[str, Any]) -> dict[str, Any]:
 
 
 def plan(source: str, target: str, results_dir: str | Path = "results",
-         checkpoint_dir: str | Path = "checkpoints", trust_rows: bool = False) -> Plan:
-    """Find what carries ``source`` and check that relabelling it ``target`` is true and safe."""
+         checkpoint_dir: str | Path = "checkpoints", trust_rows: bool = False,
+         methods: Sequence[str] | None = None) -> Plan:
+    """Find what carries ``source`` (in the runs of ``methods``; None: all) and check that
+    relabelling it ``target`` is true and safe."""
     from hmlib.config import get_profile
     from hmlib.experiments.identity import config_differences
     from hmlib.storage import load_checkpoint
@@ -72,6 +109,7 @@ def plan(source: str, target: str, results_dir: str | Path = "results",
     results_dir, checkpoint_dir = Path(results_dir), Path(checkpoint_dir)
     out = Plan()
     try:
+        methods = check_methods(methods)
         want = get_profile(target)
     except ValueError as exc:
         out.problems.append(str(exc))
@@ -81,38 +119,36 @@ def plan(source: str, target: str, results_dir: str | Path = "results",
                             f"{want.name!r}; relabel to that")
     if source == target:
         out.problems.append("--from and --to are the same name")
-    for p in _csv_files(results_dir):
+    for p in _csv_files(results_dir, methods):
         names = _profiles_in(p)
         if source in names:
             out.csv_files.append(p)
         if target in names:
             out.problems.append(f"{p} already holds rows of {target!r}")
-    for p in sorted((results_dir / "attention").glob("*/*/seed*.npz")) if (results_dir / "attention").is_dir() else []:
+    for p in _run_files(results_dir / "attention", "seed*.npz", methods, _ATTENTION_METHOD_PART):
         with np.load(p, allow_pickle=False) as z:
             if "profile" in z.files and str(z["profile"]) == source:
                 out.npz_files.append(p)
     src_ck, dst_ck = checkpoint_dir / source, checkpoint_dir / target
-    if dst_ck.exists() and any(dst_ck.rglob("*")):
-        out.problems.append(f"{dst_ck} already exists")
-    if src_ck.is_dir():
-        out.checkpoint_files = sorted(src_ck.rglob("*.pt"))
-        out.status_files = sorted(src_ck.rglob("*.json"))
+    if _run_files(dst_ck, "*", methods):
+        out.problems.append(f"{dst_ck} already holds {_of(methods)}checkpoints")
+    out.checkpoint_files = _run_files(src_ck, "*.pt", methods)
+    out.status_files = _run_files(src_ck, "*.json", methods)
     src_pol, dst_pol = results_dir / "policies" / source, results_dir / "policies" / target
-    if dst_pol.exists() and any(dst_pol.rglob("*")):
-        out.problems.append(f"{dst_pol} already exists")
-    if src_pol.is_dir():
-        out.policy_files = sorted(src_pol.rglob("*.pt"))
-    expect = _comparable(want.to_dict())
+    if _run_files(dst_pol, "*", methods):
+        out.problems.append(f"{dst_pol} already holds {_of(methods)}policies")
+    out.policy_files = _run_files(src_pol, "*.pt", methods)
     for p in out.checkpoint_files:
         ck = load_checkpoint(p)
         if ck.get("profile") != source:
             out.problems.append(f"{p} names profile {ck.get('profile')!r}, not {source!r}")
             continue
+        method = str(ck.get("method"))
         have = _comparable(ck.get("config") or {})
-        diff = config_differences(have, expect)
+        diff = config_differences(have, _comparable(want.for_method(method).to_dict()), method)
         if diff:
-            out.problems.append(f"{p}: its configuration is not what {target!r} means now (differs in "
-                                f"{', '.join(diff)}); that name would be false")
+            out.problems.append(f"{p}: its configuration is not what {target!r} means now for {method} "
+                                f"(differs in {', '.join(diff)}); that name would be false")
     if not out.checkpoint_files and (out.csv_files or out.npz_files) and not trust_rows:
         out.problems.append(f"no checkpoint of {source!r} under {checkpoint_dir} to check the configuration "
                             "against; pass --trust-rows if you know the rows were made with what "
@@ -148,10 +184,15 @@ def _rewrite_csv(path: Path, source: str, target: str) -> None:
 
 def _move_tree(files: list[Path], src_root: Path, dst_root: Path, write) -> None:
     """``write(src, dst)`` for every file (its path under ``dst_root`` as under ``src_root``), then
-    remove ``src_root``."""
+    remove those files and the folders under ``src_root`` (itself included) they leave empty."""
     for p in files:
         write(p, dst_root / p.relative_to(src_root))
-    shutil.rmtree(src_root)
+    for p in files:
+        p.unlink()
+    for d in sorted({q for p in files for q in p.parents if q == src_root or src_root in q.parents},
+                    key=lambda q: len(q.parts), reverse=True):
+        if d.is_dir() and not any(d.iterdir()):
+            d.rmdir()
 
 
 def apply(p: Plan, source: str, target: str, results_dir: str | Path = "results",
@@ -198,12 +239,14 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--checkpoint-dir", default="checkpoints")
     parser.add_argument("--trust-rows", action="store_true",
                         help="relabel rows even without a checkpoint to check their configuration against")
+    parser.add_argument("--methods", nargs="+", metavar="METHOD", default=None,
+                        help="relabel only these methods' runs (default: every method's)")
     parser.add_argument("--dry-run", action="store_true", help="print what would change, change nothing")
 
 
 def run(args: argparse.Namespace) -> int:
-    p = plan(args.source, args.target, args.results_dir, args.checkpoint_dir, args.trust_rows)
-    summary = {"from": args.source, "to": args.target, "csv_files": [str(f) for f in p.csv_files],
+    p = plan(args.source, args.target, args.results_dir, args.checkpoint_dir, args.trust_rows, args.methods)
+    summary = {"from": args.source, "to": args.target, "methods": args.methods, "csv_files": [str(f) for f in p.csv_files],
                "npz_files": [str(f) for f in p.npz_files], "checkpoints": [str(f) for f in p.checkpoint_files],
                "policies": [str(f) for f in p.policy_files], "problems": p.problems, "applied": False}
     if p.problems:

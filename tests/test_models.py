@@ -331,6 +331,23 @@ def test_registry_and_shapes_are_checked():
         ac.graphs([np.ones((4, 4), int) * 3])
 
 
+@pytest.mark.parametrize("method", ["hm-d", "amorpheus", "metamorph"])
+def test_default_options_are_what_build_uses(method):
+    from hmlib.models import default_options
+
+    opts = default_options(method)
+    expect = {"hm-d": (3, 0.02, 4), "amorpheus": (3, 0.02, None), "metamorph": (5, 0.02, None)}[method]
+    assert (opts["n_layers"], opts["pos_std"], opts.get("neighbourhood")) == expect
+    torch.manual_seed(0)
+    a = build(method, 2)
+    torch.manual_seed(0)
+    b = build(method, 2, **opts)            # every option named at its default: the same network
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+    with pytest.raises(ValueError, match="unknown method"):
+        default_options("hm-x")
+
+
 def test_same_seed_same_model_dropout_off_by_default():
     a, b = _model("hm-n", seed=3), _model("hm-n", seed=3)
     for pa, pb in zip(a.parameters(), b.parameters()):

@@ -313,6 +313,35 @@ def test_overrides_reach_the_body_counts_and_the_network():
         build("hm-d", 2, **get_profile("cpu+model.bogus=1").model_overrides)
 
 
+def test_a_profiles_per_method_model_defaults_reach_that_methods_runs_only():
+    import dataclasses
+
+    from hmlib.experiments.identity import RunIdentity, config_differences
+
+    base = get_profile("smoke")
+    prof = dataclasses.replace(base, method_model_defaults={"metamorph": {"pos_std": 1.0, "n_layers": 2}})
+    mm, hm = prof.for_method("metamorph"), prof.for_method("hm-d")
+    assert mm.model_overrides == {"pos_std": 1.0, "n_layers": 2} and mm.method_model_defaults == {}
+    assert hm.model_overrides == {} and hm.to_dict() == base.to_dict() and mm.for_method("metamorph") == mm
+    mine = profile_with_overrides(prof, {"model.pos_std": 0.5}).for_method("metamorph")
+    assert mine.model_overrides == {"pos_std": 0.5, "n_layers": 2}          # a --set beats the method's entry
+    bodies = [np.ones((5, 5), dtype=np.int64)]
+    ids = {m: RunIdentity.of("train", "Walker-v0", m, 0, prof, bodies, "paper").config for m in ("metamorph", "hm-d")}
+    assert ids["metamorph"]["model_overrides"] == {"pos_std": 1.0, "n_layers": 2}
+    assert ids["hm-d"]["model_overrides"] == {}
+    # a checkpoint made before the entry existed differs in exactly those options for metamorph
+    before = RunIdentity.of("train", "Walker-v0", "metamorph", 0, base, bodies, "paper").config
+    assert config_differences(before, ids["metamorph"], "metamorph") == ["model_overrides.n_layers",
+                                                                         "model_overrides.pos_std"]
+    # an option named at the network's own default is the same configuration as leaving it out
+    named = profile_with_overrides(base, {"model.pos_std": 0.02, "model.n_layers": 5})
+    same = {**RunIdentity.of("train", "Walker-v0", "metamorph", 0, named, bodies, "paper").config,
+            "name": before["name"]}
+    assert config_differences(before, same, "metamorph") == []
+    assert config_differences(before, same) == ["model_overrides.n_layers", "model_overrides.pos_std"]
+    assert config_differences(before, same, "amorpheus") == ["model_overrides.n_layers"]   # 3 layers there
+
+
 def _body_case(seed: int = 3):
     """3 envs of 2 bodies (env 2 runs body 0 again), different offsets per body and cell."""
     rng = np.random.default_rng(seed)

@@ -76,3 +76,38 @@ def test_rows_without_checkpoints_need_trust(tmp_path, smoke_train, monkeypatch,
     assert main(["relabel", "--from", "smoke", "--to", "smoke+node_stats=kind", "--trust-rows", *dirs]) == 0
     assert set(_profiles(csv_path)) == {"smoke+node_stats=kind"}
     assert RL.plan("nope", "smoke", tmp / "results", tmp / "none").problems  # nothing carries it
+
+
+def test_relabel_one_methods_runs_after_its_model_default_changes(smoke_train, monkeypatch, capsys):
+    tmp, kw, hm_csv = smoke_train
+    mm_csv = ex.train("Walker-v0", "metamorph", 0, **kw)
+    # the code gives smoke's MetaMorph another position-embedding init; HM-D's runs keep their meaning
+    changed = dataclasses.replace(C.SMOKE, method_model_defaults={"metamorph": {"pos_std": 1.0}})
+    monkeypatch.setitem(C.PROFILES, "smoke", changed)
+    with pytest.raises(ValueError, match=r"does not belong to this run.*model_overrides.pos_std"):
+        ex.train("Walker-v0", "metamorph", 0, resume=True, **kw)
+    capsys.readouterr()
+    ex.train("Walker-v0", "hm-d", 0, resume=True, **kw)
+    assert "is complete: nothing to do" in capsys.readouterr().out
+    dirs = ["--results-dir", str(tmp / "results"), "--checkpoint-dir", str(tmp / "ck")]
+    old = "smoke+model.pos_std=0.02"
+    assert main(["relabel", "--from", "smoke", "--to", "smoke+model.pos_std=1.0", "--methods", "metamorph",
+                 *dirs]) == 2
+    assert "would be false" in capsys.readouterr().out
+    assert main(["relabel", "--from", "smoke", "--to", old, "--methods", "hm-x", *dirs]) == 2
+    assert "unknown method(s) ['hm-x']" in capsys.readouterr().out
+    assert main(["relabel", "--from", "smoke", "--to", old, "--methods", "metamorph", *dirs]) == 0
+    assert set(_profiles(mm_csv)) == {old} and set(_profiles(hm_csv)) == {"smoke"}
+    ck = tmp / "ck"
+    assert (storage.checkpoint_path(ck, old, "Walker-v0", "metamorph", 0) / "latest.pt").is_file()
+    assert (storage.checkpoint_path(ck, "smoke", "Walker-v0", "hm-d", 0) / "latest.pt").is_file()
+    assert not storage.checkpoint_path(ck, "smoke", "Walker-v0", "metamorph", 0).exists()
+    pols = tmp / "results" / "policies"
+    assert (pols / old / "paper" / "Walker-v0" / "metamorph" / "seed0.pt").is_file()
+    assert (pols / "smoke" / "paper" / "Walker-v0" / "hm-d" / "seed0.pt").is_file()
+    assert not (pols / "smoke" / "paper" / "Walker-v0" / "metamorph").exists()
+    capsys.readouterr()
+    ex.train("Walker-v0", "metamorph", 0, resume=True, **{**kw, "profile": old})
+    assert "is complete: nothing to do" in capsys.readouterr().out
+    # the same relabel again: nothing of metamorph carries smoke any more
+    assert main(["relabel", "--from", "smoke", "--to", old, "--methods", "metamorph", *dirs]) == 2

@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     from hmlib.ppo import set_threads
     from hmlib.precision import measurable, resolve
 
-    prof = get_profile(args.profile)
+    prof = get_profile(args.profile).for_method(args.method)
     if args.iterations < 1:
         raise SystemExit("error: --iterations must be >= 1")
     if args.timed_epochs is not None and not 1 <= args.timed_epochs <= prof.ppo.n_epochs:

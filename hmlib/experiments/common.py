@@ -38,12 +38,13 @@ def validate(task: str, method: str, seed: int, profile: str) -> Profile:
 def run_profile(task: str, method: str, seed: int, profile: str, overrides: Any = None,
                 iterations: int | None = None) -> Profile:
     """:func:`validate`, then the PPO ``overrides`` (``["field=value", ...]`` or a parsed dict;
-    the profile's name then carries them) and the ``iterations`` override."""
+    the profile's name then carries them) and the ``iterations`` override; the profile as ``method``
+    uses it (:meth:`hmlib.config.Profile.for_method`: its model options are the network's)."""
     prof = validate(task, method, seed, profile)
     if overrides:
         prof = profile_with_overrides(prof, parse_overrides(overrides) if not isinstance(overrides, dict)
                                       else overrides)
-    return with_iterations(prof, iterations)
+    return with_iterations(prof, iterations).for_method(method)
 
 
 def with_iterations(prof: Profile, iterations: int | None) -> Profile:

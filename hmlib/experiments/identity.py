@@ -32,11 +32,12 @@ class RunIdentity:
     @classmethod
     def of(cls, kind: str, task: str, method: str, seed: int, profile: Profile, bodies: Sequence[np.ndarray],
            robots: str, device: str = "cpu", source: str | None = None) -> "RunIdentity":
-        """The identity of a stage of this run on ``device`` (its precision resolved there)."""
+        """The identity of a stage of this run on ``device`` (its precision resolved there; the
+        profile as ``method`` uses it, :meth:`hmlib.config.Profile.for_method`)."""
         import torch
 
         return cls(kind, task, method, int(seed), profile.name, robots,
-                   resolve_precision(profile.ppo.precision, device), profile.to_dict(),
+                   resolve_precision(profile.ppo.precision, device), profile.for_method(method).to_dict(),
                    torch.as_tensor(np.stack(bodies).astype(np.int64)), source)
 
     def to_dict(self) -> dict[str, Any]:
@@ -64,7 +65,7 @@ class RunIdentity:
                 problems.append(f"{key}: checkpoint has {ck.get(key)!r}, this run wants {getattr(self, key)!r}")
         if ck.get("config") != self.config:
             a, b = _flatten(ck.get("config") or {}), _flatten(self.config)
-            diff = config_differences(ck.get("config") or {}, self.config)
+            diff = config_differences(ck.get("config") or {}, self.config, self.method)
             if diff:
                 problems.append("config differs in " + ", ".join(
                     f"{k} (checkpoint {a.get(k)!r} vs {b.get(k)!r})" for k in diff[:8]))
@@ -76,11 +77,40 @@ class RunIdentity:
                              + ". Use another --checkpoint-dir or --overwrite to start over.")
 
 
-def config_differences(checkpoint: dict[str, Any], expected: dict[str, Any]) -> list[str]:
+def config_differences(checkpoint: dict[str, Any], expected: dict[str, Any], method: str | None = None) -> list[str]:
     """The flattened keys (``ppo.lr``) in which a checkpoint's config differs from ``expected``,
-    leaving out fields the checkpoint predates that ``expected`` leaves at their default."""
+    leaving out fields the checkpoint predates that ``expected`` leaves at their default and, given
+    the run's ``method``, a model option one side sets to the value the other's network takes by
+    default (``model_overrides.pos_std``: 0.02 named or not)."""
     a, b = _flatten(checkpoint), _flatten(expected)
-    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and not _added_at_default(k, a, b))
+    model_defaults = _model_defaults(method)
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and not _added_at_default(k, a, b)
+                  and not _model_default(k, a, b, model_defaults))
+
+
+_MODEL_KEY = "model_overrides."
+
+
+def _model_defaults(method: str | None) -> dict[str, Any]:
+    """:func:`hmlib.models.default_options` of ``method`` ({} for None or an unknown method)."""
+    from hmlib.models import METHODS, default_options
+
+    return {_MODEL_KEY + k: v for k, v in default_options(method).items()} if method in METHODS else {}
+
+
+def _model_default(key: str, a: dict[str, Any], b: dict[str, Any], defaults: dict[str, Any]) -> bool:
+    """``key`` is a model option set on one side only, to the network's default."""
+    if not key.startswith(_MODEL_KEY) or key not in defaults or (key in a) == (key in b):
+        return False
+    value = a[key] if key in a else b[key]
+    return _same(value, defaults[key])
+
+
+def _same(x: Any, y: Any) -> bool:
+    """Equal, tuples and lists alike (a checkpoint may hold either)."""
+    if isinstance(x, (list, tuple)) and isinstance(y, (list, tuple)):
+        return list(x) == list(y)
+    return x == y
 
 
 def _added_at_default(key: str, checkpoint: dict[str, Any], expected: dict[str, Any]) -> bool:

@@ -14,18 +14,34 @@ from hmlib import ALL_METHODS
 from hmlib.models.graph import GraphBatch, RelationLayout, make_graph_batch, relation_layout
 from hmlib.models.hgt import HeteroMorpheus
 from hmlib.models.policy import ActorCritic
-from hmlib.models.transformer import TransformerNet, amorpheus, metamorph
+from hmlib.models.transformer import AMORPHEUS, METAMORPH, TransformerNet, amorpheus, metamorph
 
 HM_KINDS = {"hm-n": "n", "hm-d": "d", "hm-nd": "nd"}
 METHODS: tuple[str, ...] = ALL_METHODS  # every method the models provide (hmlib's one registry)
-_GRAPH_KEYS = ("neighbourhood", "convention")
+_GRAPH_DEFAULTS: dict[str, Any] = {"neighbourhood": 4, "convention": "empty-source"}
+_GRAPH_KEYS = tuple(_GRAPH_DEFAULTS)
 
-__all__ = ["ActorCritic", "GraphBatch", "METHODS", "build", "make_graph_batch", "relation_layout",
-           "RelationLayout", "n_params"]
+__all__ = ["ActorCritic", "GraphBatch", "METHODS", "build", "default_options", "make_graph_batch",
+           "relation_layout", "RelationLayout", "n_params"]
 
 
 def _allowed(fn: Any) -> set[str]:
     return {p for p in inspect.signature(fn).parameters if p not in ("self", "global_dim", "layout")}
+
+
+def _defaults(fn: Any) -> dict[str, Any]:
+    return {name: p.default for name, p in inspect.signature(fn).parameters.items()
+            if name not in ("self", "global_dim", "layout") and p.default is not inspect.Parameter.empty}
+
+
+def default_options(method: str) -> dict[str, Any]:
+    """Every option :func:`build` takes for ``method``, with the value it uses when not overridden
+    (ValueError on an unknown method)."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
+    if method in HM_KINDS:
+        return {**_defaults(HeteroMorpheus.__init__), **_GRAPH_DEFAULTS}
+    return {**_defaults(TransformerNet.__init__), **(AMORPHEUS if method == "amorpheus" else METAMORPH)}
 
 
 def build(method: str, global_dim: int, **overrides: Any) -> ActorCritic:
@@ -41,8 +57,8 @@ def build(method: str, global_dim: int, **overrides: Any) -> ActorCritic:
         bad = sorted(set(overrides) - allowed)
         if bad:
             raise ValueError(f"unknown option(s) {bad} for {method}; known: {sorted(allowed | set(_GRAPH_KEYS))}")
-        layout = relation_layout(HM_KINDS[method], graph.get("neighbourhood", 4),
-                                 graph.get("convention", "empty-source"))
+        graph = {**_GRAPH_DEFAULTS, **graph}
+        layout = relation_layout(HM_KINDS[method], graph["neighbourhood"], graph["convention"])
         node_dim = overrides.get("node_dim", 8)
         return ActorCritic(method, lambda: HeteroMorpheus(global_dim, layout, **overrides), global_dim,
                            node_dim=node_dim, layout=layout, neighbourhood=layout.neighbourhood,

@@ -140,19 +140,20 @@ class TransformerNet(nn.Module):
         return self.decoder(x, self.glob(globals_) if self.glob is not None else None), attn
 
 
+#: the options in which each baseline differs from :class:`TransformerNet`'s defaults
+AMORPHEUS: dict = dict(d_model=128, heads=2, n_layers=3, ff=256, global_mode="input", pos_embedding=False,
+                       mask_empty=False, final_norm=True, decoder_hidden=())
+METAMORPH: dict = dict(d_model=128, heads=1, n_layers=5, ff=1024, global_mode="decoder", pos_embedding=True,
+                       mask_empty=True, final_norm=False, decoder_hidden=(64,))
+
+
 def amorpheus(global_dim: int, **kw) -> TransformerNet:
     """Amorpheus: embed 128, 3 layers, 2 heads, ff 256, globals appended to the node input, final
     LayerNorm, decoder Linear(128 -> 1); no position embedding, no mask (configurable)."""
-    cfg = dict(d_model=128, heads=2, n_layers=3, ff=256, global_mode="input", pos_embedding=False,
-               mask_empty=False, final_norm=True, decoder_hidden=())
-    cfg.update(kw)
-    return TransformerNet(global_dim, **cfg)
+    return TransformerNet(global_dim, **{**AMORPHEUS, **kw})
 
 
 def metamorph(global_dim: int, **kw) -> TransformerNet:
     """MetaMorph: embed 128, 5 layers, 1 head, ff 1024, learnt position embedding, key-padding
     mask on empty cells, no final norm, MLP_g [G -> 64 -> 64] before the decoder [192 -> 64 -> 1]."""
-    cfg = dict(d_model=128, heads=1, n_layers=5, ff=1024, global_mode="decoder", pos_embedding=True,
-               mask_empty=True, final_norm=False, decoder_hidden=(64,))
-    cfg.update(kw)
-    return TransformerNet(global_dim, **cfg)
+    return TransformerNet(global_dim, **{**METAMORPH, **kw})
