@@ -149,10 +149,12 @@ def plan(source: str, target: str, results_dir: str | Path = "results",
         if diff:
             out.problems.append(f"{p}: its configuration is not what {target!r} means now for {method} "
                                 f"(differs in {', '.join(diff)}); that name would be false")
-    if not out.checkpoint_files and (out.csv_files or out.npz_files) and not trust_rows:
-        out.problems.append(f"no checkpoint of {source!r} under {checkpoint_dir} to check the configuration "
-                            "against; pass --trust-rows if you know the rows were made with what "
-                            f"{target!r} means now")
+    with_rows = {p.parent.name for p in out.csv_files + out.npz_files}
+    unchecked = sorted(with_rows - {p.relative_to(src_ck).parts[_RUN_METHOD_PART] for p in out.checkpoint_files})
+    if unchecked and not trust_rows:
+        out.problems.append(f"no checkpoint of {source!r} for {', '.join(unchecked)} under {checkpoint_dir} to "
+                            "check the configuration against; pass --trust-rows if you know the rows were made "
+                            f"with what {target!r} means now")
     if not (out.csv_files or out.npz_files or out.checkpoint_files or out.policy_files):
         out.problems.append(f"nothing carries profile {source!r} under {results_dir} or {checkpoint_dir}")
     return out

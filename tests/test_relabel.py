@@ -111,3 +111,16 @@ def test_relabel_one_methods_runs_after_its_model_default_changes(smoke_train, m
     assert "is complete: nothing to do" in capsys.readouterr().out
     # the same relabel again: nothing of metamorph carries smoke any more
     assert main(["relabel", "--from", "smoke", "--to", old, "--methods", "metamorph", *dirs]) == 2
+
+
+def test_every_method_with_rows_needs_its_own_checkpoint_or_trust(smoke_train, monkeypatch, capsys):
+    tmp, kw, _ = smoke_train
+    other = ex.train("Walker-v0", "amorpheus", 0, **{**kw, "checkpoint_dir": tmp / "elsewhere"})
+    changed = dataclasses.replace(C.SMOKE, ppo=dataclasses.replace(C.SMOKE.ppo, node_stats="body"))
+    monkeypatch.setitem(C.PROFILES, "smoke", changed)
+    args = ["relabel", "--from", "smoke", "--to", "smoke+node_stats=kind", "--results-dir", str(tmp / "results"),
+            "--checkpoint-dir", str(tmp / "ck")]
+    assert main(args) == 2   # hm-d's checkpoint cannot vouch for amorpheus's rows
+    assert "no checkpoint of 'smoke' for amorpheus under" in capsys.readouterr().out
+    assert set(_profiles(other)) == {"smoke"}
+    assert main([*args, "--methods", "hm-d"]) == 0 and set(_profiles(other)) == {"smoke"}
