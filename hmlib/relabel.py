@@ -62,13 +62,18 @@ def _csv_files(results_dir: Path, methods: Sequence[str] | None) -> list[Path]:
 _RUN_METHOD_PART, _ATTENTION_METHOD_PART = 2, 1
 
 
+def _method_of(path: Path, root: Path, part: int = _RUN_METHOD_PART) -> str | None:
+    """The method of the run a file under ``root`` belongs to (None where the path is too short)."""
+    parts = path.relative_to(root).parts
+    return parts[part] if len(parts) > part + 1 else None
+
+
 def _run_files(root: Path, pattern: str, methods: Sequence[str] | None, part: int = _RUN_METHOD_PART) -> list[Path]:
     """The files matching ``pattern`` under ``root`` of ``methods``' runs (None: all)."""
     if not root.is_dir():
         return []
     return sorted(p for p in root.rglob(pattern) if p.is_file()
-                  and (methods is None or (len(p.relative_to(root).parts) > part + 1
-                                           and p.relative_to(root).parts[part] in methods)))
+                  and (methods is None or _method_of(p, root, part) in methods))
 
 
 def _of(methods: Sequence[str] | None) -> str:
@@ -150,7 +155,7 @@ def plan(source: str, target: str, results_dir: str | Path = "results",
             out.problems.append(f"{p}: its configuration is not what {target!r} means now for {method} "
                                 f"(differs in {', '.join(diff)}); that name would be false")
     with_rows = {p.parent.name for p in out.csv_files + out.npz_files}
-    unchecked = sorted(with_rows - {p.relative_to(src_ck).parts[_RUN_METHOD_PART] for p in out.checkpoint_files})
+    unchecked = sorted(with_rows - {_method_of(p, src_ck) for p in out.checkpoint_files})
     if unchecked and not trust_rows:
         out.problems.append(f"no checkpoint of {source!r} for {', '.join(unchecked)} under {checkpoint_dir} to "
                             "check the configuration against; pass --trust-rows if you know the rows were made "

@@ -20,18 +20,26 @@ HM_KINDS = {"hm-n": "n", "hm-d": "d", "hm-nd": "nd"}
 METHODS: tuple[str, ...] = ALL_METHODS  # every method the models provide (hmlib's one registry)
 _GRAPH_DEFAULTS: dict[str, Any] = {"neighbourhood": 4, "convention": "empty-source"}
 _GRAPH_KEYS = tuple(_GRAPH_DEFAULTS)
+#: the Transformer baselines: (factory, the options in which it differs from TransformerNet's defaults)
+_BASELINES: dict[str, tuple[Any, dict[str, Any]]] = {"amorpheus": (amorpheus, AMORPHEUS),
+                                                     "metamorph": (metamorph, METAMORPH)}
 
 __all__ = ["ActorCritic", "GraphBatch", "METHODS", "build", "default_options", "make_graph_batch",
            "relation_layout", "RelationLayout", "n_params"]
 
 
+def _options(fn: Any) -> dict[str, inspect.Parameter]:
+    """The keyword options of a network's constructor (what an override may name)."""
+    return {name: p for name, p in inspect.signature(fn).parameters.items()
+            if name not in ("self", "global_dim", "layout")}
+
+
 def _allowed(fn: Any) -> set[str]:
-    return {p for p in inspect.signature(fn).parameters if p not in ("self", "global_dim", "layout")}
+    return set(_options(fn))
 
 
 def _defaults(fn: Any) -> dict[str, Any]:
-    return {name: p.default for name, p in inspect.signature(fn).parameters.items()
-            if name not in ("self", "global_dim", "layout") and p.default is not inspect.Parameter.empty}
+    return {name: p.default for name, p in _options(fn).items() if p.default is not inspect.Parameter.empty}
 
 
 def default_options(method: str) -> dict[str, Any]:
@@ -41,7 +49,7 @@ def default_options(method: str) -> dict[str, Any]:
         raise ValueError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
     if method in HM_KINDS:
         return {**_defaults(HeteroMorpheus.__init__), **_GRAPH_DEFAULTS}
-    return {**_defaults(TransformerNet.__init__), **(AMORPHEUS if method == "amorpheus" else METAMORPH)}
+    return {**_defaults(TransformerNet.__init__), **_BASELINES[method][1]}
 
 
 def build(method: str, global_dim: int, **overrides: Any) -> ActorCritic:
@@ -69,7 +77,7 @@ def build(method: str, global_dim: int, **overrides: Any) -> ActorCritic:
     bad = sorted(set(overrides) - allowed)
     if bad:
         raise ValueError(f"unknown option(s) {bad} for {method}; known: {sorted(allowed)}")
-    fn = amorpheus if method == "amorpheus" else metamorph
+    fn = _BASELINES[method][0]
     return ActorCritic(method, lambda: fn(global_dim, **overrides), global_dim,
                        node_dim=overrides.get("node_dim", 8))
 
