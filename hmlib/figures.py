@@ -91,13 +91,16 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
     against a 1000-iteration axis).
     ``mark_zero`` draws iteration 0 as a marker (zero-shot). Where the seeds averaged change along a
     curve (``seed_set``, e.g. seeds 0, 1 to 50 and seed 0 alone after), the line breaks there: a
-    faint dotted join and a "seed(s) ..." label mark the change. Returns the matplotlib Figure.
+    faint dotted join and a "seed(s) ..." label mark the change. Where a run went on from its
+    policy file after its checkpoints were lost (``continued_from``,
+    :mod:`hmlib.experiments.continuation`), an open diamond marks the iteration it went on from.
+    Returns the matplotlib Figure.
     """
     if paper_x not in ("scaled", "iteration"):
         raise ValueError(f"paper_x must be 'scaled' or 'iteration', got {paper_x!r}")
     fig, by_task, flat = _task_axes(tasks)
     handles = {}
-    seed_set_changes = False
+    seed_set_changes = continuations = False
     for task, ax in by_task.items():
         s_t = summary[summary["task"] == task]
         ours_max = float(x_max) if x_max else (float(s_t["iteration"].max()) if len(s_t) else 0.0)
@@ -131,6 +134,11 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
                         if key not in handles or (handles[key].get_marker() not in (None, "None", "")
                                                   and hi - lo > 1):
                             handles[key] = h                             # a line rather than a lone point
+                starts = s["continued_from"].dropna().unique() if "continued_from" in s.columns else []
+                for n in starts:  # where a run went on from its policy file (a fresh optimiser)
+                    if (x == float(n)).any():
+                        ax.plot([float(n)], y[x == float(n)][:1], "D", color=color, mfc="white", ms=6, zorder=3)
+                        continuations = True
                 if mark_zero and (x == 0).any():
                     ax.plot([0], y[x == 0][:1], "o", color=color, ms=5)
             if paper is not None:
@@ -158,6 +166,9 @@ def plot_curves(summary: pd.DataFrame, paper: pd.DataFrame | None, tasks: Sequen
     legend = [h for _, h in sorted(handles.items(), key=lambda kv: kv[0])]
     if seed_set_changes:
         legend.append(Line2D([], [], color="0.4", lw=1.0, ls=(0, (1, 2)), label="seed set changes"))
+    if continuations:
+        legend.append(Line2D([], [], color="0.4", marker="D", mfc="white", ls="none",
+                             label="continued from its policy file"))
     if paper is not None:
         legend.append(Line2D([], [], color="0.4", ls="--", alpha=0.6,
                              label="paper" + (" (iterations rescaled to our run)" if paper_x == "scaled" else "")))

@@ -24,7 +24,11 @@ lists / dicts, loadable with ``torch.load(weights_only=True)``:
   for phase "train", ``unseen_bodies`` for "finetune"); evaluating other bodies first gathers theirs
   from a rollout of the frozen policy (:func:`hmlib.ppo.gather_obs_stats`, as ``transfer`` does).
   The state also says what empty cells are given (``empty_inputs``: "zero", or "paper", minus the
-  robot's COM; files without it: "zero"), so evaluation feeds the policy the inputs it trained on.
+  robot's COM; files without it: "zero"), so evaluation feeds the policy the inputs it trained on;
+- optional (files exported since it was added): ``reward_scaler``, the run's per-body reward
+  statistics (:class:`hmlib.ppo.RewardScaler` state), which a training continued from the file
+  (``train --from-policy``, :mod:`hmlib.experiments.continuation`) starts from; and
+  ``continued_from``, the iteration such a continued run went on from.
 
 Python API::
 
@@ -55,7 +59,7 @@ KIND = "hmlib-policy"
 EVAL_SEED = 20240801  # evaluation envs' reset seed (fixed: Catcher offsets per episode index)
 #: checkpoint keys that are run state, not identity (everything else of a checkpoint is identity)
 NON_IDENTITY_KEYS = frozenset({"trainer", "bodies", "format", "iteration", "complete", "best_mean", "eval_mean",
-                               "wall_s", "version", "torch_threads", "envs", "pending"})
+                               "wall_s", "version", "torch_threads", "envs", "pending", "continued_from"})
 _REQUIRED = ("task", "method", "seed", "profile", "phase", "iteration", "env_steps", "global_dim",
              "model_overrides", "identity", "train_bodies", "unseen_bodies", "actor", "actor_dtype", "obs_norm")
 _DTYPES = ("bfloat16", "float16", "float32")
@@ -103,6 +107,8 @@ def from_checkpoint(ck: dict[str, Any], train_bodies: Sequence[np.ndarray], unse
         exported_from=str(exported_from), identity=identity,
         train_bodies=_bodies_tensor(train_bodies), unseen_bodies=_bodies_tensor(unseen_bodies),
         actor=actor, critic=critic, model_rest=rest, actor_dtype=dtype, obs_norm=obs_norm,
+        **({"reward_scaler": trainer["reward_scaler"]} if "reward_scaler" in trainer else {}),
+        **({"continued_from": int(ck["continued_from"])} if ck.get("continued_from") is not None else {}),
     )
 
 

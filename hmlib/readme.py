@@ -60,7 +60,9 @@ def progress_table(results_dir: str | Path = "results", profile: str = PROFILE) 
     """Which runs of ``profile`` on each task's default robot set exist and how far they went: one
     row per task, one column per method (columns: task, robots, then :data:`hmlib.METHODS`); a cell
     names, per seed, the last evaluated training iteration ("s0 100") and, after a ";", that of
-    the seed's fine-tuning ("fine-tuned s0 30"); "-" where there is no row."""
+    the seed's fine-tuning ("fine-tuned s0 30"), and where a training went on from its policy file
+    after its checkpoints were lost, from which iteration ("s0 100 (continued from 90)"); "-"
+    where there is no row."""
     from hmlib import results as R
     from hmlib.robots import resolve_robots
 
@@ -70,8 +72,14 @@ def progress_table(results_dir: str | Path = "results", profile: str = PROFILE) 
         if kind == "transfer":
             df = df[df["phase"] == "finetune"]
         last = df.groupby(["task", "method", "seed"])["iteration"].max()
+        continued = df.groupby(["task", "method", "seed"])["continued_from"].agg(
+            lambda v: ", ".join(str(int(n)) for n in sorted(v.dropna().unique())))
         for (task, method), seeds in last.groupby(level=[0, 1]):
-            cell = ", ".join(f"s{seed} {int(it)}" for (_, _, seed), it in seeds.items())
+            parts = []
+            for key, it in seeds.items():
+                note = f" (continued from {continued[key]})" if continued[key] else ""
+                parts.append(f"s{key[2]} {int(it)}{note}")
+            cell = ", ".join(parts)
             reached.setdefault((task, method), []).append(prefix + cell)
     rows = [dict(task=task, robots=resolve_robots(task, "default"),
                  **{m: "; ".join(reached.get((task, m), [])) or "-" for m in METHODS}) for task in TASKS]

@@ -52,9 +52,12 @@ def read_stats(results_dir: str | Path, kind: str, task: str, method: str, seed:
         df = pd.read_csv(path)
     except Exception as exc:  # noqa: BLE001
         raise ValueError(f"{path}: cannot be read as CSV ({exc})") from exc
-    missing = [c for c in STATS_COLUMNS if c not in df.columns]
+    missing = [c for c in STATS_COLUMNS if c not in df.columns and c not in OPTIONAL_COLUMNS]
     if missing:
         raise ValueError(f"{path}: not a diagnostics file (missing columns {', '.join(missing)})")
+    for col, default in OPTIONAL_COLUMNS.items():  # files from before these columns existed
+        if col in STATS_COLUMNS and col not in df.columns:
+            df[col] = default
     return df
 
 
@@ -103,6 +106,12 @@ def validate_results(df: pd.DataFrame, kind: str, source: str = "results") -> pd
     if bad.any():
         raise ValueError(f"{source}: eval_return_stochastic holds non-numbers or infinite values (empty = not measured)")
     df["eval_return_stochastic"] = num.astype("float64")
+    cont = pd.to_numeric(df["continued_from"], errors="coerce")
+    given = df["continued_from"].notna() & (df["continued_from"].astype(str).str.strip() != "")
+    if (cont.isna() & given).any() or (cont < 0).any() or (cont.dropna() != np.floor(cont.dropna())).any():
+        raise ValueError(f"{source}: continued_from must be empty or a non-negative integer (the iteration a "
+                         "run was continued from)")
+    df["continued_from"] = cont.astype("float64")
     df["robots"] = df["robots"].fillna(OPTIONAL_COLUMNS["robots"]).astype(str)
     bad_sets = set(df["robots"]) - set(ROBOT_SETS)
     if bad_sets:

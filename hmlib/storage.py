@@ -43,17 +43,19 @@ KINDS: dict[str, tuple[str, str]] = {  # kind -> (phase, split)
 }
 #: the kinds of run that write per-iteration PPO diagnostics (zero-shot rows come from training's)
 STATS_KINDS: tuple[str, ...] = ("train", "transfer")
-#: columns of a train/transfer CSV, in the order :mod:`hmlib.experiments` writes them
+#: columns of a train/transfer CSV, in the order :mod:`hmlib.experiments` writes them;
+#: ``continued_from``: empty, or the iteration N of the policy file a training went on from after
+#: its checkpoints were lost (:mod:`hmlib.experiments.continuation`; rows past N only)
 RESULT_COLUMNS: tuple[str, ...] = (
     "task", "method", "seed", "profile", "robots", "phase", "iteration", "env_steps", "body", "split",
-    "eval_return", "eval_return_stochastic", "precision", "wall_s", "version",
+    "eval_return", "eval_return_stochastic", "precision", "wall_s", "continued_from", "version",
 )
 #: columns of a per-iteration PPO diagnostics CSV (``<results>/stats/<train|transfer>/<task>/<method>/seed<S>.csv``):
 #: means over the update's minibatches, the rollout's mean raw reward, episodes ended, seconds
 STATS_COLUMNS: tuple[str, ...] = (
     "task", "method", "seed", "profile", "robots", "phase", "iteration", "env_steps", "pg_loss", "v_loss",
     "approx_kl", "clipfrac", "explained_variance", "grad_norm", "mean_raw_reward", "episodes_done",
-    "rollout_s", "update_s", "precision", "version",
+    "rollout_s", "update_s", "precision", "continued_from", "version",
 )
 #: columns of an attention CSV as written; ``robots`` and ``train_iteration`` (how far the training
 #: run had trained when analysed) are optional when reading (older files lack them)
@@ -99,8 +101,10 @@ def checkpoint_path(checkpoint_dir: str | Path, profile: str, task: str, method:
 
 # ----------------------------------------------------------------------------- files
 
-#: what rows written before a column existed read as (made with the generated set, no stochastic eval)
-LEGACY_DEFAULTS: dict[str, str] = {"robots": "hmlib", "eval_return_stochastic": "", "precision": "fp32"}
+#: what rows written before a column existed read as (made with the generated set, no stochastic eval,
+#: not continued from a policy file)
+LEGACY_DEFAULTS: dict[str, str] = {"robots": "hmlib", "eval_return_stochastic": "", "precision": "fp32",
+                                   "continued_from": ""}
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:

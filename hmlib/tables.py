@@ -31,21 +31,24 @@ def per_seed_curves(df: pd.DataFrame, metric: str = "deterministic") -> pd.DataF
 
     ``metric``: "deterministic" (``eval_return``) or "stochastic" (``eval_return_stochastic``;
     evaluations without it are left out). Columns: task, method, robots, seed, iteration,
-    env_steps, mean_return, n_bodies.
+    env_steps, mean_return, n_bodies, continued_from (NaN, or the iteration a run went on from its
+    policy file, :mod:`hmlib.experiments.continuation`).
     """
     if metric not in METRICS:
         raise ValueError(f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
-    cols = ["task", "method", "robots", "seed", "iteration", "env_steps", "mean_return", "n_bodies"]
+    cols = ["task", "method", "robots", "seed", "iteration", "env_steps", "mean_return", "n_bodies", "continued_from"]
     col = METRICS[metric]
     if df.empty or col not in df.columns:
         return pd.DataFrame(columns=cols)
     df = _with_robots(df)
+    if "continued_from" not in df.columns:
+        df = df.assign(continued_from=np.nan)
     df = df[df[col].notna()]
     if df.empty:
         return pd.DataFrame(columns=cols)
     g = df.groupby(["task", "method", "robots", "seed", "iteration"], sort=True)
     out = g.agg(env_steps=("env_steps", "max"), mean_return=(col, "mean"),
-                n_bodies=("body", "nunique")).reset_index()
+                n_bodies=("body", "nunique"), continued_from=("continued_from", "max")).reset_index()
     return out[cols]
 
 
@@ -54,17 +57,22 @@ def seed_summary(curves: pd.DataFrame) -> pd.DataFrame:
 
     Columns: task, method, robots, iteration, env_steps, mean, std (sample std over seeds; 0 for
     one seed), min, max, n_seeds, seed_set (the seeds averaged, e.g. "0,1": a curve whose seed set
-    changes between iterations is not one seed mean).
+    changes between iterations is not one seed mean), continued_from (the latest iteration any of
+    them went on from its policy file, NaN: none).
     """
-    cols = ["task", "method", "robots", "iteration", "env_steps", "mean", "std", "min", "max", "n_seeds", "seed_set"]
+    cols = ["task", "method", "robots", "iteration", "env_steps", "mean", "std", "min", "max", "n_seeds", "seed_set",
+            "continued_from"]
     if curves.empty:
         return pd.DataFrame(columns=cols)
     curves = _with_robots(curves)
+    if "continued_from" not in curves.columns:
+        curves = curves.assign(continued_from=np.nan)
     g = curves.groupby(["task", "method", "robots", "iteration"], sort=True)
     out = g.agg(env_steps=("env_steps", "mean"), mean=("mean_return", "mean"), std=("mean_return", "std"),
                 min=("mean_return", "min"), max=("mean_return", "max"),
                 n_seeds=("seed", "nunique"),
-                seed_set=("seed", lambda v: ",".join(str(int(x)) for x in sorted(set(v))))).reset_index()
+                seed_set=("seed", lambda v: ",".join(str(int(x)) for x in sorted(set(v)))),
+                continued_from=("continued_from", "max")).reset_index()
     out["std"] = out["std"].fillna(0.0)
     return out[cols]
 
@@ -166,12 +174,13 @@ def at_iterations_table(df: pd.DataFrame, iterations: Sequence[int] = (50, 100),
     stoch_vs_paper (ours_stoch / paper; empty where the paper's curve is below
     :data:`RATIO_MIN_PAPER`), stoch_gain (ours_stoch minus the same seeds' stochastic return at
     iteration 0) and paper_gain (the paper's curve there minus at 0): how far each has learnt,
-    whatever the task's return scale."""
+    whatever the task's return scale; continued_from (the latest iteration one of those seeds went on
+    from its policy file before this one, :mod:`hmlib.experiments.continuation`; NaN: none)."""
     det, sto = per_seed_curves(df, "deterministic"), per_seed_curves(df, "stochastic")
     if paper is None:
         paper = load_paper_curves("train")
     cols = ["task", "method", "robots", "iteration", "seeds", "ours", "ours_std", "ours_stoch",
-            "ours_stoch_std", "paper", "stoch_vs_paper", "stoch_gain", "paper_gain"]
+            "ours_stoch_std", "paper", "stoch_vs_paper", "stoch_gain", "paper_gain", "continued_from"]
     rows = []
     for (task, method, robots), c in det.groupby(["task", "method", "robots"], sort=False):
         cs = sto[(sto["task"] == task) & (sto["method"] == method) & (sto["robots"] == robots)]
@@ -189,7 +198,8 @@ def at_iterations_table(df: pd.DataFrame, iterations: Sequence[int] = (50, 100),
                              ours=float(at.mean()), ours_std=_std(at), ours_stoch=s_mean,
                              ours_stoch_std=_std(s_at["mean_return"]) if len(s_at) else math.nan, paper=pv,
                              stoch_vs_paper=s_mean / pv if pv >= RATIO_MIN_PAPER else math.nan,
-                             stoch_gain=float(np.mean(gains)) if gains else math.nan, paper_gain=pv - p0))
+                             stoch_gain=float(np.mean(gains)) if gains else math.nan, paper_gain=pv - p0,
+                             continued_from=float(c[c["iteration"] == it]["continued_from"].max())))
     if not rows:
         return pd.DataFrame(columns=cols)
     return _order(pd.DataFrame(rows, columns=cols))

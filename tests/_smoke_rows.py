@@ -71,12 +71,21 @@ def write(results_dir: Path, out: Path) -> None:
 
 
 def read_expected(name: str) -> list[dict[str, str]] | None:
-    """The recorded rows of ``name`` for this CPU kind (None: not recorded on this kind)."""
+    """The recorded rows of ``name`` for this CPU kind (None: not recorded on this kind); a column
+    added to the results after they were recorded reads as its legacy default
+    (:data:`hmlib.storage.LEGACY_DEFAULTS`), as the results loader reads old files."""
+    from hmlib.storage import LEGACY_DEFAULTS, RESULT_COLUMNS, STATS_COLUMNS
+
     path = expected_dir() / f"{name.replace('/', '_')}.csv"
     if not path.is_file():
         return None
     with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+        rows = list(csv.DictReader(f))
+    if name == "attention":
+        return rows
+    columns = STATS_COLUMNS if name.startswith("stats/") else RESULT_COLUMNS
+    return [{c: r.get(c, LEGACY_DEFAULTS.get(c)) for c in columns if c in r or c in LEGACY_DEFAULTS}
+            for r in rows]
 
 
 if __name__ == "__main__":

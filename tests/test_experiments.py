@@ -407,7 +407,7 @@ def test_results_writers_wait_for_the_file_lock(tmp_path):
     p = tmp_path / "seed0.csv"
     row = dict(task="Walker-v0", method="hm-d", seed=0, profile="cpu", robots="paper", phase="train", iteration=0,
                env_steps=0, body=0, split="train", eval_return="0.25", eval_return_stochastic="0.75",
-               precision="bf16", wall_s=1, version="x")
+               precision="bf16", wall_s=1, continued_from="", version="x")
     with storage.results_lock(p):
         writer = threading.Thread(target=storage.append_rows, args=(p, [row], storage.RESULT_COLUMNS))
         writer.start()
@@ -438,7 +438,7 @@ def test_old_results_file_is_upgraded_when_a_run_appends(tmp_path):
                  "Walker-v0,hm-d,0,quick,train,0,0,0,train,0.5,1.0,0.1.0\n")
     row = dict(task="Walker-v0", method="hm-d", seed=0, profile="cpu", robots="paper", phase="train", iteration=0,
                env_steps=0, body=0, split="train", eval_return="0.25", eval_return_stochastic="0.75",
-               precision="bf16", wall_s=1, version="x")
+               precision="bf16", wall_s=1, continued_from="", version="x")
     storage.append_rows(p, [row], storage.RESULT_COLUMNS)
     rows = _rows(p)
     assert tuple(rows[0]) == storage.RESULT_COLUMNS and len(rows) == 2

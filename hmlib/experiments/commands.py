@@ -86,6 +86,11 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
         parser.add_argument("--resume", action="store_true",
                             help="continue from the latest checkpoint if there is one (a complete run is skipped)")
         parser.add_argument("--overwrite", action="store_true", help="discard this profile's checkpoint and rows")
+        if command == "train":
+            parser.add_argument("--from-policy", action="store_true",
+                                help="where the run has no checkpoint, continue it from its committed policy "
+                                     "file (a fresh optimiser; its rows from there say continued_from) instead "
+                                     "of starting over; with a checkpoint, the same as --resume")
         parser.add_argument("--stop-at", type=pos_int, default=None, metavar="N",
                             help="pause after iteration N and its checkpoint, and export the policy of the last "
                                  "evaluation; --resume continues")
@@ -127,7 +132,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         if cmd == "train":
             train(args.task, args.method, args.seed, resume=args.resume, overwrite=args.overwrite,
-                  progress=not args.no_progress, zero_shot=not args.no_zero_shot, stop_at=args.stop_at, **common)
+                  progress=not args.no_progress, zero_shot=not args.no_zero_shot, stop_at=args.stop_at,
+                  from_policy=args.from_policy, **common)
         elif cmd == "zeroshot":
             zero_shot(args.task, args.method, args.seed, source=args.source, precision=args.precision, **common)
         elif cmd == "transfer":

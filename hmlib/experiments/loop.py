@@ -62,45 +62,54 @@ class Evaluation:
     stats: list[dict[str, Any]] = field(default_factory=list)  # STATS_COLUMNS rows since the last evaluation
 
 
-def stats_row(st: Any, identity: RunIdentity, stage: Stage) -> dict[str, Any]:
-    """One :data:`hmlib.storage.STATS_COLUMNS` row from a trainer's ``IterationStats``."""
+def stats_row(st: Any, identity: RunIdentity, stage: Stage, continued_from: int | None = None) -> dict[str, Any]:
+    """One :data:`hmlib.storage.STATS_COLUMNS` row from a trainer's ``IterationStats``
+    (``continued_from``: the policy file's iteration a continued run went on from, None: none)."""
     return dict(task=identity.task, method=identity.method, seed=identity.seed, profile=identity.profile,
                 robots=identity.robots, phase=stage.phase, iteration=st.iteration, env_steps=st.env_steps,
                 pg_loss=repr(st.pg_loss), v_loss=repr(st.v_loss), approx_kl=repr(st.approx_kl),
                 clipfrac=repr(st.clipfrac), explained_variance=repr(st.explained_variance),
                 grad_norm=repr(st.grad_norm), mean_raw_reward=repr(st.mean_raw_reward),
                 episodes_done=st.episodes_done, rollout_s=round(st.rollout_s, 3), update_s=round(st.update_s, 3),
-                precision=identity.precision, version=hmlib.__version__)
+                precision=identity.precision, continued_from=_mark(continued_from), version=hmlib.__version__)
+
+
+def _mark(continued_from: int | None) -> str:
+    return "" if continued_from is None else str(int(continued_from))
 
 
 def eval_rows(identity: RunIdentity, phase: str, split: str, it: int, env_steps: int, det: np.ndarray,
-              stoch: np.ndarray | None, wall_s: float) -> list[dict[str, Any]]:
+              stoch: np.ndarray | None, wall_s: float, continued_from: int | None = None) -> list[dict[str, Any]]:
     """The :data:`hmlib.storage.RESULT_COLUMNS` rows of one evaluation: det / stoch [n_bodies]
-    (stoch None: not measured)."""
+    (stoch None: not measured; ``continued_from`` as :func:`stats_row`)."""
     return [dict(task=identity.task, method=identity.method, seed=identity.seed, profile=identity.profile,
                  robots=identity.robots, phase=phase, iteration=it, env_steps=env_steps, body=b,
                  split=split, eval_return=repr(float(det[b])),
                  eval_return_stochastic="" if stoch is None else repr(float(stoch[b])),
-                 precision=identity.precision, wall_s=wall_s, version=hmlib.__version__)
+                 precision=identity.precision, wall_s=wall_s, continued_from=_mark(continued_from),
+                 version=hmlib.__version__)
             for b in range(len(det))]
 
 
 class ResultsRecorder:
     """The recording of a stage's evaluations: rows to ``stage.csv_path`` (and the zero-shot rows to
     ``stage.zeroshot_path``), the diagnostics since the last evaluation to ``stage.stats_path``,
-    and one log line."""
+    and one log line. ``continued_from``: the iteration a continued run went on from (its rows say so)."""
 
-    def __init__(self, stage: Stage, identity: RunIdentity, profile: Profile) -> None:
+    def __init__(self, stage: Stage, identity: RunIdentity, profile: Profile,
+                 continued_from: int | None = None) -> None:
         self.stage, self.identity, self.profile = stage, identity, profile
+        self.continued_from = continued_from
 
     def __call__(self, ev: Evaluation) -> None:
-        stage, ident = self.stage, self.identity
+        stage, ident, cont = self.stage, self.identity, self.continued_from
         w = round(ev.wall_s, 3)
         append_rows(stage.csv_path, eval_rows(ident, stage.phase, stage.split, ev.iteration, ev.env_steps,
-                                              ev.deterministic, ev.stochastic, w), RESULT_COLUMNS)
+                                              ev.deterministic, ev.stochastic, w, cont), RESULT_COLUMNS)
         if ev.zero_shot is not None and stage.zeroshot_path is not None:
             append_rows(stage.zeroshot_path, eval_rows(ident, "zeroshot", "unseen", ev.iteration, ev.env_steps,
-                                                       ev.zero_shot, ev.zero_shot_stochastic, w), RESULT_COLUMNS)
+                                                       ev.zero_shot, ev.zero_shot_stochastic, w, cont),
+                        RESULT_COLUMNS)
         if ev.stats:
             append_rows(stage.stats_path, ev.stats, STATS_COLUMNS)
 
@@ -127,12 +136,15 @@ def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, 
     checkpoint ``latest`` (and ``best``), write the status, log, reset the envs. Between boundaries
     (where the trainer's env can hand over its state) every iteration checkpoints ``stage.partial``
     with the envs' state and the diagnostics rows not yet written, so that a run killed between
-    evaluations loses at most one iteration. ``resume_state``: either checkpoint. ``stop_at``: pause
-    after that iteration (see :func:`check_stop_at`), the run left resumable."""
+    evaluations loses at most one iteration. ``resume_state``: either checkpoint, or the start a
+    policy file gives (:func:`hmlib.experiments.continuation.continuation_state`); its
+    ``continued_from`` goes into every row and checkpoint from here. ``stop_at``: pause after that
+    iteration (see :func:`check_stop_at`), the run left resumable."""
     import torch
     from tqdm.auto import tqdm
 
-    recorder = ResultsRecorder(stage, identity, profile)
+    continued_from = None if resume_state is None else resume_state.get("continued_from")
+    recorder = ResultsRecorder(stage, identity, profile, continued_from)
     record = record or recorder
     seed = identity.seed
     best_mean, wall0 = -float("inf"), 0.0
@@ -162,7 +174,8 @@ def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, 
     def payload(it: int, complete: bool, eval_mean: float) -> dict[str, Any]:
         return dict(identity.to_dict(), format=CHECKPOINT_FORMAT, iteration=it, complete=complete,
                     best_mean=best_mean, eval_mean=eval_mean, wall_s=wall(), version=hmlib.__version__,
-                    torch_threads=torch.get_num_threads(), trainer=trainer.state_dict())
+                    torch_threads=torch.get_num_threads(), trainer=trainer.state_dict(),
+                    **({} if continued_from is None else {"continued_from": int(continued_from)}))
 
     def evaluate(it: int) -> Evaluation:
         returns = evaluator.evaluate(trainer.model, trainer.obs_norm, device)  # [NB, episodes]
@@ -204,14 +217,16 @@ def ppo_loop(stage: Stage, trainer: Any, evaluator: Any, identity: RunIdentity, 
     try:
         if resume_state is None:
             boundary(0)
-        elif start < stage.iterations:
+        elif not stage.latest.exists():  # a start without a checkpoint (a policy file's): it becomes the first
+            save_checkpoint(stage.latest, payload(start, False, last_mean))
+        if resume_state is not None and start < stage.iterations:
             if "envs" in resume_state:  # a checkpoint between evaluations: the envs go on
                 trainer.load_env_state(resume_state["envs"])
             else:
                 trainer.reset_envs(derived_seed(seed, stage.seed_code, start))
         end = stage.iterations if stop_at is None else min(stop_at, stage.iterations)
         while trainer.iteration < end:
-            pending.append(stats_row(trainer.iterate(), identity, stage))
+            pending.append(stats_row(trainer.iterate(), identity, stage, continued_from))
             bar.update(1)
             it = trainer.iteration
             if it % profile.eval_interval == 0 or it == stage.iterations:

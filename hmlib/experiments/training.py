@@ -7,6 +7,7 @@ from typing import Any
 from hmlib.device import check_device, sim_arch
 from hmlib.experiments.common import (build_model, close_envs, make_vecenv, robot_bodies, run_evaluator, run_profile,
                                       seed_everything, setup_threads, train_identity, zero_shot_evaluator)
+from hmlib.experiments.continuation import continuation_state, read_continuation
 from hmlib.experiments.export import export_if_missing, export_policy
 from hmlib.experiments.identity import RunIdentity
 from hmlib.experiments.loop import (Stage, check_stop_at, complete_in_results, paused_note, ppo_loop,
@@ -19,7 +20,7 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
           checkpoint_dir: str | Path = "checkpoints", resume: bool = False, overwrite: bool = False,
           threads: int | None = None, device: str = "cpu", progress: bool = True,
           iterations: int | None = None, robots: str | None = None, overrides: Any = None,
-          zero_shot: bool = True, stop_at: int | None = None) -> Path:
+          zero_shot: bool = True, stop_at: int | None = None, from_policy: bool = False) -> Path:
     """Train one (task, method, seed) run at ``profile``; returns the results CSV path.
 
     ``zero_shot``: also evaluate the policy on the unseen bodies at every evaluation (rows to
@@ -31,7 +32,13 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
     rows and checkpoint paths then carries them (``cpu+lr=0.0003+node_stats=body``). ``stop_at``: pause
     after the checkpoint of that iteration (any: between evaluations ``partial.pt`` holds the envs
     too), export the policy of the last evaluation, and leave the run to ``resume``; its rows are
-    those an uninterrupted run has up to there."""
+    those an uninterrupted run has up to there.
+
+    ``from_policy``: where the run has no checkpoint, continue it from its committed policy file
+    (an evaluation iteration N before the end, with its critic) instead of starting over: the
+    rows up to N stay, a fresh optimiser starts, and the rows past N record ``continued_from`` N
+    (:mod:`hmlib.experiments.continuation`). Where a checkpoint exists the run resumes from it
+    exactly, as with ``resume``."""
     from hmlib.ppo import PPOTrainer
 
     prof = run_profile(task, method, seed, profile, overrides, iterations)
@@ -55,7 +62,16 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
         return stage.csv_path
     bodies = robot_bodies(task, "train", prof.n_train_bodies, robots)
     identity = RunIdentity.of("train", task, method, seed, prof, bodies, robots, device)
-    state = prepare_stage(stage, identity, resume, overwrite)
+    start = None
+    if from_policy and not overwrite and not stage.latest.exists():
+        start = read_continuation(results_dir, prof, task, method, seed, robots, identity, stage.csv_path)
+        state = None
+        if stop_at is not None and stop_at <= int(start["iteration"]):
+            raise ValueError(f"--stop-at {stop_at} is not past the policy file's iteration {start['iteration']}")
+        if stage.partial is not None:
+            stage.partial.unlink(missing_ok=True)
+    else:
+        state = prepare_stage(stage, identity, resume or from_policy, overwrite)
     if stopped_early(stage, state, stop_at):
         return stage.csv_path
     seed_everything(seed)
@@ -64,6 +80,13 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
     trainer = PPOTrainer(env, model, bodies, prof.ppo, seed=seed, total_iterations=prof.iterations, device=device)
     evaluator = run_evaluator(task, bodies, prof, n_threads, device)
     unseen = zero_shot_evaluator(task, prof, seed, robots, n_threads, device) if zero_shot else None
+    if start is not None:
+        state = continuation_state(trainer, start, stage.csv_path, stage.stats_path, stage.zeroshot_path, prof,
+                                   robots, seed, prof.ppo.eval_select)
+        print(f"train {task} {method} seed{seed}: no checkpoint in {ck}; continuing from its policy file at "
+              f"iteration {state['continued_from']} (bf16 weights, observation statistics"
+              f"{', reward statistics' if 'reward_scaler' in start else ''}; a fresh optimiser): its rows past "
+              f"{state['continued_from']} record continued_from={state['continued_from']}")
     try:
         ppo_loop(stage, trainer, evaluator, identity, prof, device, state, progress, unseen, stop_at=stop_at)
     finally:

@@ -44,7 +44,7 @@ def zero_shot(task: str, method: str, seed: int = 0, profile: str = "cpu", resul
         unseen.close()
     it = int(ck["iteration"])
     rows = eval_rows(identity, "zeroshot", "unseen", it, int(ck["trainer"]["env_steps"]), det, stoch,
-                     round(float(ck.get("wall_s", 0.0)), 3))
+                     round(float(ck.get("wall_s", 0.0)), 3), ck.get("continued_from"))
     path = result_path(results_dir, "zeroshot", task, method, seed)
     with results_lock(path):
         kept = [r for r in read_rows(path) if r["profile"] != prof.name or r["robots"] != robots

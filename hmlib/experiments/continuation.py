@@ -1,0 +1,96 @@
+"""Continuing a training from its exported policy file where its checkpoints are gone.
+
+A policy file (:mod:`hmlib.policies`, format 2) holds what a training evaluation left: actor and
+critic (rounded to bf16), the observation statistics of the training bodies and, in files
+exported since it was added, the reward scaler. It does not hold the optimiser's moments, the
+random generators or the full-precision weights. A run continued from it is therefore a valid
+run of the same protocol with one perturbation at the file's iteration N, not the rows an
+uninterrupted run would give: its rows past N record ``continued_from = N``, the figures mark
+it, and a later exact resume (``--resume``) keeps the mark.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from hmlib.config import Profile
+from hmlib.experiments.common import derived_seed, run_command
+from hmlib.experiments.identity import RunIdentity
+from hmlib.storage import RESULT_COLUMNS, STATS_COLUMNS, drop_rows_after, policy_path, read_rows
+
+#: separates the continuation's random streams from the run's others (hmlib.experiments.common.derived_seed)
+CONTINUATION_SEED_CODE = 7
+
+
+def read_continuation(results_dir: str | Path, prof: Profile, task: str, method: str, seed: int, robots: str,
+                      identity: RunIdentity, csv_path: Path) -> dict[str, Any]:
+    """The checked policy dict a training continues from: the run's committed policy file of
+    training (format 2, with its critic) at an evaluation iteration N before the run's end, whose
+    rows at N are in ``csv_path``. ValueError saying what is wrong and what to run instead."""
+    from hmlib.policies import read
+
+    file = policy_path(results_dir, prof.name, task, method, seed, False, robots=robots)
+    retrain = f"`{run_command('train', task, method, seed, prof.name, robots)} --overwrite` starts it over"
+    if not file.is_file():
+        raise ValueError(f"--from-policy: no checkpoint and no policy file {file} to continue from; {retrain}")
+    data = read(file, method=method, task=task)
+    if data["phase"] != "train":
+        raise ValueError(f"--from-policy: {file} holds a fine-tuned policy, not a training one")
+    if "critic" not in data:
+        raise ValueError(f"--from-policy: {file} (policy format {data['format']}) holds the actor only; "
+                         f"continuing needs the critic too; {retrain}")
+    identity.check(dict(data["identity"], bodies=data["train_bodies"].long()), file)
+    n = int(data["iteration"])
+    if n >= prof.iterations:
+        raise ValueError(f"--from-policy: {file} holds the finished training (iteration {n} of "
+                         f"{prof.iterations}): nothing to continue")
+    if n % prof.eval_interval:
+        raise ValueError(f"--from-policy: {file} stands at iteration {n}, not an evaluation of profile "
+                         f"{prof.name} (every {prof.eval_interval})")
+    bodies = {r["body"] for r in read_rows(csv_path) if r.get("profile") == prof.name
+              and r.get("robots") == robots and r.get("iteration") == str(n)}
+    if bodies < {str(b) for b in range(prof.n_train_bodies)}:
+        raise ValueError(f"--from-policy: {csv_path} lacks this run's rows at iteration {n}, the policy file's: "
+                         f"the continuation would have no curve to continue; {retrain}")
+    return data
+
+
+def continuation_state(trainer: Any, data: dict[str, Any], csv_path: Path, stats_path: Path,
+                       zeroshot_path: Path | None, prof: Profile, robots: str, seed: int,
+                       select: str) -> dict[str, Any]:
+    """Put ``trainer`` where the policy dict ``data`` left its run (weights, statistics, reward
+    scaler where the file has it, iteration, env steps; a fresh optimiser; random generators
+    seeded from (``seed``, N)), drop the run's rows past N, and return the state
+    :func:`hmlib.experiments.loop.ppo_loop` resumes from (``continued_from`` = N)."""
+    import torch
+
+    from hmlib.policies import start_weights
+
+    n = int(data["iteration"])
+    trainer.model.load_state_dict(start_weights(data))
+    trainer.obs_norm.load_state_dict(data["obs_norm"])
+    if trainer.obs_norm.n_bodies not in (0, trainer.n_bodies):
+        raise ValueError(f"the policy file's observation statistics hold {trainer.obs_norm.n_bodies} bodies, "
+                         f"the run trains {trainer.n_bodies}")
+    if "reward_scaler" in data:
+        trainer.reward_scaler.load_state_dict(data["reward_scaler"])
+    trainer.iteration, trainer.env_steps = n, int(data["env_steps"])
+    torch.manual_seed(derived_seed(seed, CONTINUATION_SEED_CODE, n))
+    trainer.generator.manual_seed(derived_seed(seed, CONTINUATION_SEED_CODE, n, 1))
+    rows = [r for r in read_rows(csv_path) if r.get("profile") == prof.name and r.get("robots") == robots
+            and int(r["iteration"]) <= n]
+    column = "eval_return_stochastic" if select == "stochastic" else "eval_return"
+    means: dict[int, list[float]] = {}
+    for r in rows:  # the selection metric of each evaluation, as the run computed it (best.pt's choice)
+        means.setdefault(int(r["iteration"]), []).append(float(r[column] or r["eval_return"]))
+    at_n = [r for r in rows if int(r["iteration"]) == n]
+    dropped = 0
+    for path, columns in ((csv_path, RESULT_COLUMNS), (stats_path, STATS_COLUMNS), (zeroshot_path, RESULT_COLUMNS)):
+        if path is not None:
+            dropped += drop_rows_after(path, prof.name, robots, n, columns)
+    if dropped:
+        print(f"--from-policy: {dropped} rows past iteration {n} (the policy file's) dropped; they are rewritten "
+              "as the run goes on")
+    mean_of = {it: sum(v) / len(v) for it, v in means.items()}
+    return dict(trainer=trainer.state_dict(), best_mean=max(mean_of.values()), eval_mean=mean_of[n],
+                wall_s=max(float(r["wall_s"]) for r in at_n), continued_from=n)
