@@ -22,8 +22,10 @@ from hmlib.params import METRICS
 from hmlib.results import OPTIONAL_COLUMNS, load_paper_curves
 
 
-def _with_robots(df: pd.DataFrame) -> pd.DataFrame:
-    return df if "robots" in df.columns else df.assign(robots=OPTIONAL_COLUMNS["robots"])
+def _with_optional_columns(df: pd.DataFrame) -> pd.DataFrame:
+    """``df`` with the robot set and the continuation mark where it predates them."""
+    missing = {c: OPTIONAL_COLUMNS[c] for c in ("robots", "continued_from") if c not in df.columns}
+    return df.assign(**missing) if missing else df
 
 
 def per_seed_curves(df: pd.DataFrame, metric: str = "deterministic") -> pd.DataFrame:
@@ -40,9 +42,7 @@ def per_seed_curves(df: pd.DataFrame, metric: str = "deterministic") -> pd.DataF
     col = METRICS[metric]
     if df.empty or col not in df.columns:
         return pd.DataFrame(columns=cols)
-    df = _with_robots(df)
-    if "continued_from" not in df.columns:
-        df = df.assign(continued_from=np.nan)
+    df = _with_optional_columns(df)
     df = df[df[col].notna()]
     if df.empty:
         return pd.DataFrame(columns=cols)
@@ -64,9 +64,7 @@ def seed_summary(curves: pd.DataFrame) -> pd.DataFrame:
             "continued_from"]
     if curves.empty:
         return pd.DataFrame(columns=cols)
-    curves = _with_robots(curves)
-    if "continued_from" not in curves.columns:
-        curves = curves.assign(continued_from=np.nan)
+    curves = _with_optional_columns(curves)
     g = curves.groupby(["task", "method", "robots", "iteration"], sort=True)
     out = g.agg(env_steps=("env_steps", "mean"), mean=("mean_return", "mean"), std=("mean_return", "std"),
                 min=("mean_return", "min"), max=("mean_return", "max"),
