@@ -193,6 +193,15 @@ class Profile:
         return d
 
 
+#: MetaMorph as the paper's code builds it, where that is no bug (docs/deviations.md): the position
+#: embedding drawn with std 1, PyTorch's default bias on the input embedding, and the encoder's
+#: blocks deep-copied from one. Its key-padding mask on empty cells (the original MetaMorph's),
+#: zero inputs for empty cells and dropout 0 stay ours. Runs made before are named
+#: cpu+model.embed_bias=zero+model.identical_layers=False+model.pos_std=0.02.
+FAITHFUL_BASELINE_OPTIONS: dict[str, dict[str, Any]] = {
+    "metamorph": {"pos_std": 1.0, "embed_bias": "default", "identical_layers": True},
+}
+
 # node_stats="body" (one set of observation statistics per body, as the original's one VecNormalize
 # per robot): at the cpu protocol it learnt far faster than the shared statistics on Walker-v0
 # (docs/fidelity.md); runs made with the shared ones are relabelled cpu+node_stats=kind.
@@ -202,6 +211,7 @@ PAPER = Profile(
                   precision="auto", node_stats="body"),
     n_train_bodies=15, n_unseen_bodies=10, iterations=1000, eval_interval=50,
     finetune_iterations=500, seeds=(0, 1, 2, 3, 4), catcher_eval_episodes=4,
+    method_model_defaults=FAITHFUL_BASELINE_OPTIONS,
 )
 
 # The paper's iteration (PAPER's PPO config unchanged), truncated to 100 iterations: one of our
@@ -212,6 +222,7 @@ CPU = Profile(
     ppo=PAPER.ppo,
     n_train_bodies=15, n_unseen_bodies=10, iterations=100, eval_interval=10,
     finetune_iterations=50, seeds=(0,), catcher_eval_episodes=2,
+    method_model_defaults=FAITHFUL_BASELINE_OPTIONS,
 )
 
 # The former reduced `cpu` profile (quick looks, not comparable per iteration with the paper):

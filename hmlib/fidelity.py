@@ -136,10 +136,12 @@ def plot_fidelity(cv: pd.DataFrame, paper: pd.DataFrame, task: str, method: str,
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("mean return over training bodies")
     handles, labels = axes[1].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 3), frameon=False,
-               bbox_to_anchor=(0.5, -0.06))
+    ncol = 1 if max(map(len, labels), default=0) > 50 else max(min(len(labels), 3), 1)  # long names: one per line
+    legend_h = 0.25 * math.ceil(len(labels) / ncol) + 0.2                     # inches under the axes
+    fig.set_figheight(3.6 + legend_h)
+    fig.legend(handles, labels, loc="lower center", ncol=ncol, frameon=False, bbox_to_anchor=(0.5, 0.0))
     fig.suptitle(title or f"{task} {method}: our runs against the paper's curve")
-    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    fig.tight_layout(rect=(0, legend_h / (3.6 + legend_h), 1, 1))
     return fig
 
 
@@ -148,9 +150,14 @@ def plot_fidelity(cv: pd.DataFrame, paper: pd.DataFrame, task: str, method: str,
 #: figure; a comparison without any rows is skipped, and says so.
 COMPARISONS: tuple[tuple[str, str, str, tuple[str, ...]], ...] = (
     ("Walker-v0", "hm-d", "paper", ("cpu", "cpu+node_stats=kind", "cpu+model.pos_std=1.0")),
-    ("Walker-v0", "metamorph", "paper", ("cpu", "cpu+model.pos_std=1.0", "cpu+model.embed_bias=default",
-                                         "cpu+empty_inputs=paper+model.mask_empty=False",
-                                         "cpu+model.identical_layers=True", "cpu+precision=fp32")),
+    # MetaMorph: the paper's code's options (the default), each reverted alone, ours before them
+    # (all three reverted; the run made before they became the default), and the paper's empty cells
+    ("Walker-v0", "metamorph", "paper", ("cpu",
+                                         "cpu+model.embed_bias=zero+model.identical_layers=False+model.pos_std=0.02",
+                                         "cpu+model.embed_bias=zero+model.identical_layers=False",
+                                         "cpu+model.pos_std=0.02", "cpu+model.embed_bias=zero",
+                                         "cpu+model.identical_layers=False",
+                                         "cpu+empty_inputs=paper+model.mask_empty=False", "cpu+precision=fp32")),
     ("Pusher-v0", "hm-d", "paper", ("cpu",)),
 )
 

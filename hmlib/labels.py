@@ -21,6 +21,9 @@ OVERRIDE_LABELS: dict[str, str] = {
     "empty_inputs=paper": "empty cells carry -COM (the paper's inputs)",
     "model.embed_bias=default": "PyTorch's embedding bias init",
     "model.identical_layers=True": "blocks start as copies of the first",
+    "model.pos_std=0.02": "position embedding std 0.02",
+    "model.embed_bias=zero": "zero embedding bias",
+    "model.identical_layers=False": "blocks drawn on their own",
 }
 
 

@@ -342,6 +342,29 @@ def test_a_profiles_per_method_model_defaults_reach_that_methods_runs_only():
     assert config_differences(before, same, "amorpheus") == ["model_overrides.n_layers"]   # 3 layers there
 
 
+@pytest.mark.parametrize("name", ["cpu", "paper"])
+def test_the_paper_protocol_builds_metamorph_as_the_papers_code_and_leaves_the_others(name):
+    """``cpu`` and ``paper`` give MetaMorph the paper's code's init (std-1 position embedding,
+    PyTorch's embedding bias, blocks copied from one) and keep its mask; no other method changes,
+    and the reduced profiles keep ours; the run made before is named by reverting all three."""
+    from hmlib.models import build
+
+    prof = get_profile(name)
+    mm = prof.for_method("metamorph").model_overrides
+    assert mm == {"pos_std": 1.0, "embed_bias": "default", "identical_layers": True}
+    assert all(prof.for_method(m).model_overrides == {} for m in ("hm-d", "hm-n", "amorpheus"))
+    assert all(get_profile(p).for_method("metamorph").model_overrides == {} for p in ("smoke", "quick"))
+    torch.manual_seed(0)
+    net = build("metamorph", 2, **mm).actor
+    assert net.pos.std().item() == pytest.approx(1.0, rel=0.1) and torch.count_nonzero(net.embed.bias) == 128
+    first = net.layers[0].state_dict()
+    assert all(torch.equal(first[k], v) for blk in net.layers[1:] for k, v in blk.state_dict().items())
+    assert net.mask_empty
+    before = get_profile(f"{name}+model.embed_bias=zero+model.identical_layers=False+model.pos_std=0.02")
+    assert before.for_method("metamorph").model_overrides == {"pos_std": 0.02, "embed_bias": "zero",
+                                                              "identical_layers": False}
+
+
 def _body_case(seed: int = 3):
     """3 envs of 2 bodies (env 2 runs body 0 again), different offsets per body and cell."""
     rng = np.random.default_rng(seed)
