@@ -435,13 +435,18 @@ def save_table(table: pd.DataFrame, figures_dir: str | Path, name: str) -> list[
     return [csv, md]
 
 
+#: columns of iteration numbers that are float only because they may be empty (NaN)
+WHOLE_NUMBER_COLUMNS: tuple[str, ...] = ("continued_from",)
+
+
 def to_markdown(table: pd.DataFrame, digits: int = 2) -> str:
     """A GitHub Markdown table (no tabulate dependency)."""
-    def fmt(v: Any) -> str:
+    def fmt(v: Any, whole: bool) -> str:
         if isinstance(v, (float, np.floating)):
-            return "" if math.isnan(v) else f"{v:.{digits}f}"
+            return "" if math.isnan(v) else f"{v:.0f}" if whole else f"{v:.{digits}f}"
         return str(v)
+    whole = [c in WHOLE_NUMBER_COLUMNS for c in table.columns]
     head = "| " + " | ".join(map(str, table.columns)) + " |"
     sep = "|" + "|".join("---" for _ in table.columns) + "|"
-    body = ["| " + " | ".join(fmt(v) for v in row) + " |" for row in table.itertuples(index=False)]
+    body = ["| " + " | ".join(fmt(v, w) for v, w in zip(row, whole)) + " |" for row in table.itertuples(index=False)]
     return "\n".join([head, sep, *body])

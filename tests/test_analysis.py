@@ -632,3 +632,9 @@ def test_a_method_gets_one_legend_entry_across_panels_and_robot_sets():
     assert labels.count("HM-D") == 1
     (handle,) = [h for h, t in zip(fig.legends[0].legend_handles, labels) if t == "HM-D"]
     assert handle.get_marker() in (None, "None", "")                             # the line, not the lone point
+
+
+def test_markdown_tables_write_iteration_columns_as_whole_numbers():
+    """``continued_from`` is float only because most rows have none: 90, not 90.00; empty stays empty."""
+    t = pd.DataFrame({"iteration": [90, 100], "mean_return": [2.125, 2.6], "continued_from": [np.nan, 90.0]})
+    assert T.to_markdown(t).splitlines()[2:] == ["| 90 | 2.12 |  |", "| 100 | 2.60 | 90 |"]
