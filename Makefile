@@ -12,8 +12,9 @@ ROBOTS_OPT := $(if $(ROBOTS),--robots $(ROBOTS))
 EXECUTOR ?= local
 DEVICE   ?= cpu
 RERUN    ?=
+FROM_POLICY ?=
 SLURM_ARGS ?=
-SWEEP    := $(PY) -m hmlib sweep --profile $(PROFILE) --workers $(WORKERS) --executor $(EXECUTOR) --device $(DEVICE) $(if $(filter-out 0 no false,$(RERUN)),--rerun) $(ROBOTS_OPT) $(SLURM_ARGS)
+SWEEP    := $(PY) -m hmlib sweep --profile $(PROFILE) --workers $(WORKERS) --executor $(EXECUTOR) --device $(DEVICE) $(if $(filter-out 0 no false,$(RERUN)),--rerun) $(if $(filter-out 0 no false,$(FROM_POLICY)),--from-policy) $(ROBOTS_OPT) $(SLURM_ARGS)
 export OMP_NUM_THREADS ?= $(THREADS)
 export HMLIB_THREADS ?= $(THREADS)
 
@@ -25,6 +26,7 @@ help: ## list the targets
 	@echo "  variables: PROFILE=$(PROFILE) (smoke|quick|cpu|paper; cpu = the paper's iteration, 100 iterations; quick = reduced)"
 	@echo "             WORKERS=$(WORKERS)  THREADS=$(THREADS)  NB=(one notebook, e.g. 01)  ROBOTS=(paper|hmlib; default: paper where the task has it)"
 	@echo "             EXECUTOR=$(EXECUTOR) (local|slurm|submitit-local)  DEVICE=$(DEVICE) (cpu|cuda)  RERUN=1 (start complete runs over)"
+	@echo "             FROM_POLICY=1 (continue part-trained runs without checkpoints from their committed policy files)"
 	@echo "             SLURM_ARGS='--partition P --time HH:MM:SS --cpus N --gpus N --mem 16G --account A --qos Q --slurm KEY=VALUE'"
 
 $(VENV)/.installed: environment.txt pyproject.toml

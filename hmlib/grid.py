@@ -21,7 +21,8 @@ import numpy as np
 import hmlib
 from hmlib.config import Profile, base_profile_name, get_profile, parse_overrides, profile_with_overrides
 from hmlib.costs import CPU_KINDS, STAGE_STARTUP_S, cost, machine_kind
-from hmlib.experiments import HM_METHODS, policy_exported, policy_fine_tunable, rows_complete, validate
+from hmlib.experiments import (HM_METHODS, continuation_point, policy_exported, policy_fine_tunable, rows_complete,
+                               validate)
 from hmlib.storage import checkpoint_path, read_rows, read_status, result_path
 from hmlib.robots import resolve_robots
 
@@ -74,9 +75,10 @@ def attention_applies(task: str, method: str) -> bool:
 class ChainPlan:
     """What a chain will do: ``run`` (stages in order), ``skipped`` (complete), ``forced`` (start
     over with --overwrite: --rerun, or complete committed rows that must be made again because the
-    policy file or the checkpoint is missing), ``resume_at`` (stage -> iteration its checkpoint
-    holds), ``reason`` (stage -> why it runs), ``seconds`` (estimate) and whether the estimate is
-    measured or scaled."""
+    policy file or the checkpoint is missing), ``from_policy`` (stages continued from the committed
+    policy file, ``train --from-policy``), ``resume_at`` (stage -> iteration its checkpoint or policy
+    file holds), ``reason`` (stage -> why it runs), ``seconds`` (estimate) and whether the estimate
+    is measured or scaled."""
     task: str
     method: str
     seed: int
@@ -84,6 +86,7 @@ class ChainPlan:
     run: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     forced: list[str] = field(default_factory=list)
+    from_policy: list[str] = field(default_factory=list)
     resume_at: dict[str, int] = field(default_factory=dict)
     reason: dict[str, str] = field(default_factory=dict)
     seconds: float = 0.0
@@ -96,9 +99,12 @@ class ChainPlan:
 
 def plan_chain(task: str, method: str, seed: int, prof: Profile, stages: Sequence[str],
                results_dir: str | Path, checkpoint_dir: str | Path, rerun: bool = False,
-               robots: str | None = None) -> ChainPlan:
+               robots: str | None = None, from_policy: bool = False, device: str = "cpu") -> ChainPlan:
     """Decide which of ``stages`` this chain runs (see the module docstring). ``robots``: the
-    chain's robot set ("paper" | "hmlib" | None: the task's default, :func:`hmlib.robots.resolve_robots`)."""
+    chain's robot set ("paper" | "hmlib" | None: the task's default, :func:`hmlib.robots.resolve_robots`).
+    ``from_policy``: a part-trained training whose checkpoint is gone continues from its committed
+    policy file (:func:`hmlib.experiments.continuation.continuation_point`; a fresh optimiser, its
+    later rows marked ``continued_from``) instead of starting over; ``device``: where it will run."""
     robots = resolve_robots(task, robots)
     plan = ChainPlan(task, method, seed, robots)
     wanted = [s for s in STAGES if s in stages and (s != "attention" or attention_applies(task, method))]
@@ -121,9 +127,17 @@ def plan_chain(task: str, method: str, seed: int, prof: Profile, stages: Sequenc
         plan.skipped = [s for s in wanted if done[s]]
         for s in plan.run:
             st = state.get(s)
+            policy_at = continuation_point(results_dir, prof, task, method, seed, robots, device) \
+                if s == "train" and from_policy and not st else None
             if st and not st.get("complete"):
                 plan.resume_at[s] = int(st.get("iteration", 0))
                 plan.reason[s] = f"resume at iteration {plan.resume_at[s]}"
+                if s == "train" and from_policy:
+                    plan.from_policy.append(s)   # the same as --resume where the checkpoint is there
+            elif policy_at is not None:
+                plan.resume_at[s] = policy_at
+                plan.reason[s] = f"continue from its policy file at iteration {policy_at}"
+                plan.from_policy.append(s)
             elif s != "attention" and rows_complete(results_dir, s, task, method, seed, prof, robots):
                 plan.reason[s] = "no policy file"
                 plan.forced.append(s)  # train/transfer leave complete rows alone unless told to start over
@@ -246,6 +260,8 @@ class ChainJob(_Checkpointable):
     ``stages``: what :func:`plan_chain` decided to run, in order; ``forced``: stages started over
     (``--overwrite``) the first time they run (later attempts ``--resume``). ``log_dir``: where
     each stage's log goes (``<stage>.log``); None: the job's own stdout (submitit's log).
+    ``from_policy``: stages run with ``--from-policy`` (a training continued from its committed
+    policy file where its checkpoint is gone; with a checkpoint, the same as ``--resume``).
     ``profile``: the profile name, carrying any PPO overrides (``cpu+node_stats=body``: every stage
     reads them from it); ``robots``: the chain's robot set (None: the task's default), passed to
     every stage as ``--robots``.
@@ -260,13 +276,14 @@ class ChainJob(_Checkpointable):
     def __init__(self, task: str, method: str, seed: int, profile: str, stages: Sequence[str],
                  results_dir: str | Path, checkpoint_dir: str | Path, threads: int, device: str = "cpu",
                  forced: Sequence[str] = (), log_dir: str | Path | None = None, cwd: str | Path | None = None,
-                 in_job: bool = False, robots: str | None = None) -> None:
+                 in_job: bool = False, robots: str | None = None, from_policy: Sequence[str] = ()) -> None:
         self.task, self.method, self.seed, self.profile = task, method, int(seed), profile
         self.robots = resolve_robots(task, robots)
         self.stages = list(stages)
         self.results_dir, self.checkpoint_dir = str(results_dir), str(checkpoint_dir)
         self.threads, self.device = int(threads), device
         self.forced = set(forced)
+        self.from_policy = set(from_policy)
         self.log_dir = None if log_dir is None else str(log_dir)
         self.cwd = str(cwd) if cwd is not None else os.getcwd()
         self.in_job = bool(in_job)
@@ -287,7 +304,10 @@ class ChainJob(_Checkpointable):
         if self.device != "cpu":
             args += ["--device", self.device]
         if stage in ("train", "transfer"):
-            args.append("--overwrite" if stage in self.forced and stage not in self.started else "--resume")
+            if stage in self.forced and stage not in self.started:
+                args.append("--overwrite")
+            else:
+                args.append("--from-policy" if stage in self.from_policy else "--resume")
         return args
 
     def __call__(self) -> dict[str, Any]:
@@ -380,6 +400,7 @@ class ChainJob(_Checkpointable):
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         state.setdefault("robots", resolve_robots(state["task"], None))   # pickled before robot sets
+        state.setdefault("from_policy", set())
         self.__dict__.update(state)
 
 
@@ -416,4 +437,4 @@ def chain_job(p: ChainPlan, prof: Profile, results_dir: str | Path, checkpoint_d
     job that starts elsewhere)."""
     res, ck = (Path(results_dir).resolve(), Path(checkpoint_dir).resolve()) if absolute else (results_dir, checkpoint_dir)
     return ChainJob(p.task, p.method, p.seed, prof.name, p.run, res, ck, threads, device, forced=p.forced,
-                    log_dir=log_dir, in_job=in_job, robots=p.robots or None)
+                    log_dir=log_dir, in_job=in_job, robots=p.robots or None, from_policy=p.from_policy)

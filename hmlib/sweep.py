@@ -15,8 +15,10 @@ Pusher-v0 and the HM methods). ``python -m hmlib sweep`` (and :func:`sweep`):
    again to fine-tune it when its policy file holds the critic (format 2,
    :func:`hmlib.experiments.policy_fine_tunable`): transfer starts from that file; the attention
    analysis still needs the checkpoint.
-   Incomplete stages resume from their checkpoint if it is there, else start over; ``rerun``
-   forces every selected stage to start over. The plan (chain, stages to run, stages skipped,
+   Incomplete stages resume from their checkpoint if it is there, else start over, except that
+   with ``from_policy`` a part-trained training continues from its committed policy file (a fresh
+   optimiser; its later rows say ``continued_from``); ``rerun`` forces every selected stage to
+   start over. The plan (chain, stages to run, stages skipped,
    estimated hours from :mod:`hmlib.costs`, this CPU kind's rows) is printed first; ``dry_run`` stops there.
 2. **runs** each chain as a :class:`ChainJob`, which runs the stages as ``python -m hmlib <stage>``
    subprocesses with the same arguments whatever the executor:
@@ -67,14 +69,17 @@ def sweep(profile: str = "cpu", tasks: Sequence[str] | None = None, methods: Seq
           checkpoint_dir: str | Path = "checkpoints", progress: bool = True, dry_run: bool = False,
           executor: str = "local", device: str = "cpu", rerun: bool = False, detach: bool = False,
           slurm: SlurmOptions | None = None, log_dir: str | Path = DEFAULT_LOG_DIR,
-          robots: str | None = None, overrides: Any = None) -> int:
+          robots: str | None = None, overrides: Any = None, from_policy: bool = False) -> int:
     """Plan, print the plan, then run the grid; returns the number of failed chains (0 = all done;
     with ``detach``, 0 once submitted). Every argument is checked before anything runs or is
     submitted (ValueError).
 
     ``robots``: the robot set of every chain ("paper" | "hmlib" | None: each task's default);
     ``overrides``: PPO overrides of every run (``["node_stats=body"]``; the profile name carries
-    them, ``cpu+node_stats=body``, and every stage gets that name as ``--profile``)."""
+    them, ``cpu+node_stats=body``, and every stage gets that name as ``--profile``);
+    ``from_policy``: part-trained trainings whose checkpoints are gone continue from their committed
+    policy files (``train --from-policy``: a fresh optimiser, later rows marked ``continued_from``)
+    instead of starting over."""
     if executor not in EXECUTORS:
         raise ValueError(f"unknown executor {executor!r}; choose one of {', '.join(EXECUTORS)}")
     prof, chains = grid_chains(profile, tasks, methods, seeds, stages, robots, overrides)
@@ -85,7 +90,8 @@ def sweep(profile: str = "cpu", tasks: Sequence[str] | None = None, methods: Seq
         raise ValueError("--detach needs a submitit executor (slurm or submitit-local)")
     total_threads = int(threads) if threads else threads_from_env(prof.threads)
     per_run = max(1, total_threads // int(workers)) if executor == "local" else None
-    plans = [plan_chain(t, m, s, prof, stages, results_dir, checkpoint_dir, rerun, robots) for t, m, s in chains]
+    plans = [plan_chain(t, m, s, prof, stages, results_dir, checkpoint_dir, rerun, robots, from_policy, device)
+             for t, m, s in chains]
     todo = sorted((p for p in plans if p.run), key=lambda p: -p.seconds)   # longest first
     params: dict[str, Any] = {}
     if executor != "local":
@@ -167,6 +173,10 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
                         help="local (process pool, default), slurm (submitit job array), submitit-local "
                              "(the slurm path's jobs as subprocesses here)")
     parser.add_argument("--rerun", action="store_true", help="start every selected stage over, complete or not")
+    parser.add_argument("--from-policy", action="store_true",
+                        help="continue part-trained trainings whose checkpoints are gone from their committed policy "
+                             "files (train --from-policy: a fresh optimiser, later rows say continued_from) instead "
+                             "of starting them over")
     parser.add_argument("--dry-run", action="store_true", help="print the plan and the commands, run nothing")
     parser.add_argument("--status", action="store_true", help="per chain: done / running / failed / not started")
     parser.add_argument("--detach", action="store_true", help="submitit: return after submission (prints job ids)")
@@ -202,7 +212,7 @@ def run(args: argparse.Namespace) -> int:
                        checkpoint_dir=args.checkpoint_dir, progress=not args.no_progress, dry_run=args.dry_run,
                        executor=args.executor, device=args.device, rerun=args.rerun, detach=args.detach,
                        slurm=opts, log_dir=args.log_dir, robots=args.robots,
-                       overrides=list(args.overrides or []))
+                       overrides=list(args.overrides or []), from_policy=args.from_policy)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -223,6 +223,41 @@ def test_chain_job_commands_overwrite_only_before_a_forced_stage_starts(tmp_path
     assert cuda.command("train", 8)[-3:-1] == ["--device", "cuda"]
 
 
+def test_from_policy_continues_a_part_trained_run_without_checkpoint_only_when_asked(tmp_path):
+    """A fresh clone of a run paused at evaluation 2 of 4 (rows and its policy file, no checkpoint):
+    the plan starts it over unless asked to continue it from the file; asked, the sweep does so."""
+    from hmlib import experiments as ex
+    from hmlib.sweep import sweep
+
+    res, ck = tmp_path / "results", tmp_path / "ck"
+    ex.train("Walker-v0", "amorpheus", 0, profile="smoke", results_dir=res, checkpoint_dir=ck, threads=1,
+             progress=False, stop_at=2)
+    shutil.rmtree(ck)
+    over = grid.plan_chain("Walker-v0", "amorpheus", 0, SMOKE, ["train", "transfer"], res, ck)
+    assert over.run == ["train", "transfer"] and over.from_policy == [] and over.resume_at == {}
+    plan = grid.plan_chain("Walker-v0", "amorpheus", 0, SMOKE, ["train", "transfer"], res, ck, from_policy=True)
+    assert plan.run == ["train", "transfer"] and plan.from_policy == ["train"] and plan.resume_at == {"train": 2}
+    assert "policy file at iteration 2" in plan.reason["train"] and plan.seconds < over.seconds
+    pol = policy_path(res, "smoke", "Walker-v0", "amorpheus", 0)
+    hidden = pol.rename(pol.with_suffix(".away"))  # nothing to continue from: the plan starts over
+    assert grid.plan_chain("Walker-v0", "amorpheus", 0, SMOKE, ["train"], res, ck, from_policy=True).from_policy == []
+    hidden.rename(pol)
+    job = grid.chain_job(plan, SMOKE, res, ck, 1, "cpu", None, False)
+    assert job.command("train", 1)[-1] == "--from-policy" and job.command("transfer", 1)[-1] == "--resume"
+    job.started.add("train")                       # a requeued attempt too: with a checkpoint, an exact resume
+    assert job.command("train", 1)[-1] == "--from-policy"
+    import pickle
+
+    assert pickle.loads(pickle.dumps(job)).from_policy == {"train"}
+    kept = _rows(result_path(res, "train", "Walker-v0", "amorpheus", 0))
+    assert sweep(profile="smoke", tasks=["Walker-v0"], methods=["amorpheus"], seeds=[0], stages=["train"],
+                 results_dir=res, checkpoint_dir=ck, threads=1, progress=False, from_policy=True) == 0
+    rows = _rows(result_path(res, "train", "Walker-v0", "amorpheus", 0))
+    assert [r for r in rows if int(r["iteration"]) <= 2] == kept
+    assert {r["continued_from"] for r in rows if int(r["iteration"]) > 2} == {"2"}
+    assert {int(r["iteration"]) for r in rows} == {0, 2, 4}
+
+
 # ----------------------------------------------------------------------------- options and errors
 
 

@@ -55,6 +55,7 @@ from __future__ import annotations
 from hmlib.experiments.attention_analysis import attention
 from hmlib.experiments.common import (HM_METHODS, KNOWN_METHODS, build_model, make_vecenv, robot_bodies, run_evaluator,
                                       run_profile, validate)
+from hmlib.experiments.continuation import continuation_point
 from hmlib.experiments.export import export_policy, policy_exported, policy_fine_tunable
 from hmlib.experiments.identity import RunIdentity
 from hmlib.experiments.loop import rows_complete
@@ -62,6 +63,6 @@ from hmlib.experiments.training import train
 from hmlib.experiments.finetuning import transfer
 from hmlib.experiments.zeroshot import zero_shot
 
-__all__ = ["HM_METHODS", "KNOWN_METHODS", "RunIdentity", "attention", "build_model", "export_policy", "make_vecenv",
-           "policy_exported", "policy_fine_tunable", "robot_bodies", "rows_complete", "run_evaluator", "run_profile",
-           "train", "transfer", "validate", "zero_shot"]
+__all__ = ["HM_METHODS", "KNOWN_METHODS", "RunIdentity", "attention", "build_model", "continuation_point",
+           "export_policy", "make_vecenv", "policy_exported", "policy_fine_tunable", "robot_bodies", "rows_complete",
+           "run_evaluator", "run_profile", "train", "transfer", "validate", "zero_shot"]

@@ -10,13 +10,15 @@ it, and a later exact resume (``--resume``) keeps the mark.
 """
 from __future__ import annotations
 
+import contextlib
+import io
 from pathlib import Path
 from typing import Any
 
 from hmlib.config import Profile
-from hmlib.experiments.common import derived_seed, run_command
+from hmlib.experiments.common import derived_seed, robot_bodies, run_command
 from hmlib.experiments.identity import RunIdentity
-from hmlib.storage import RESULT_COLUMNS, STATS_COLUMNS, drop_rows_after, policy_path, read_rows
+from hmlib.storage import RESULT_COLUMNS, STATS_COLUMNS, drop_rows_after, policy_path, read_rows, result_path
 
 #: separates the continuation's random streams from the run's others (hmlib.experiments.common.derived_seed)
 CONTINUATION_SEED_CODE = 7
@@ -53,6 +55,22 @@ def read_continuation(results_dir: str | Path, prof: Profile, task: str, method:
         raise ValueError(f"--from-policy: {csv_path} lacks this run's rows at iteration {n}, the policy file's: "
                          f"the continuation would have no curve to continue; {retrain}")
     return data
+
+
+def continuation_point(results_dir: str | Path, prof: Profile, task: str, method: str, seed: int, robots: str,
+                       device: str = "cpu") -> int | None:
+    """The evaluation iteration N that ``train --from-policy`` would continue this run from when it
+    has no checkpoint (its committed policy file passes every check of :func:`read_continuation`),
+    or None where it would refuse."""
+    bodies = robot_bodies(task, "train", prof.n_train_bodies, robots)
+    identity = RunIdentity.of("train", task, method, seed, prof, bodies, robots, device)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):   # a query: the precision note is the run's to print
+            data = read_continuation(results_dir, prof, task, method, seed, robots, identity,
+                                     result_path(results_dir, "train", task, method, seed))
+    except ValueError:
+        return None
+    return int(data["iteration"])
 
 
 def continuation_state(trainer: Any, data: dict[str, Any], csv_path: Path, stats_path: Path,
