@@ -211,13 +211,16 @@ def print_plan(plans: Sequence[ChainPlan], prof: Profile, executor: str, workers
     robot_sets = "/".join(sorted({p.robots for p in plans})) or "-"
     print(f"sweep plan: profile {prof.name}, robots {robot_sets}, executor {executor}, {len(plans)} chains, "
           f"{len(plans) - len(todo)} complete, {len(todo)} to run", file=file)
+    def to_run(p: ChainPlan) -> str:
+        return ", ".join(f"{s} ({p.reason[s]})" if p.reason.get(s) and not p.reason[s].startswith("start")
+                         and p.reason[s] != "not complete" else s for s in p.run) or "-"
+
     w = max([len(p.name) for p in plans] + [5])
-    print(f"  {'chain':<{w}}  {'to run':<44}  {'skipped (complete)':<26}  est. h", file=file)
+    wr = max([len(to_run(p)) for p in plans] + [6])
+    print(f"  {'chain':<{w}}  {'to run':<{wr}}  {'skipped (complete)':<26}  est. h", file=file)
     for p in plans:
-        run = ", ".join(f"{s} ({p.reason[s]})" if p.reason.get(s) and not p.reason[s].startswith("start")
-                        and p.reason[s] != "not complete" else s for s in p.run) or "-"
         hours = f"{'' if p.measured else '~'}{p.seconds / 3600:.2f}"
-        print(f"  {p.name:<{w}}  {run:<44}  {', '.join(p.skipped) or '-':<26}  {hours:>6}", file=file)
+        print(f"  {p.name:<{w}}  {to_run(p):<{wr}}  {', '.join(p.skipped) or '-':<26}  {hours:>6}", file=file)
     total = sum(p.seconds for p in todo)
     streams = workers if executor == "local" else len(todo)
     wall = _makespan([p.seconds for p in todo], streams)
