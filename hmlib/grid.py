@@ -211,6 +211,7 @@ def print_plan(plans: Sequence[ChainPlan], prof: Profile, executor: str, workers
     robot_sets = "/".join(sorted({p.robots for p in plans})) or "-"
     print(f"sweep plan: profile {prof.name}, robots {robot_sets}, executor {executor}, {len(plans)} chains, "
           f"{len(plans) - len(todo)} complete, {len(todo)} to run", file=file)
+
     def to_run(p: ChainPlan) -> str:
         return ", ".join(f"{s} ({p.reason[s]})" if p.reason.get(s) and not p.reason[s].startswith("start")
                          and p.reason[s] != "not complete" else s for s in p.run) or "-"
