@@ -132,8 +132,6 @@ def plan_chain(task: str, method: str, seed: int, prof: Profile, stages: Sequenc
             if st and not st.get("complete"):
                 plan.resume_at[s] = int(st.get("iteration", 0))
                 plan.reason[s] = f"resume at iteration {plan.resume_at[s]}"
-                if s == "train" and from_policy:
-                    plan.from_policy.append(s)   # the same as --resume where the checkpoint is there
             elif policy_at is not None:
                 plan.resume_at[s] = policy_at
                 plan.reason[s] = f"continue from its policy file at iteration {policy_at}"
