@@ -280,6 +280,42 @@ def test_metamorph_masks_empty_keys_amorpheus_does_not():
             assert (attn[0][..., ~torch.as_tensor(filled)] == 0).all()
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32, torch.bfloat16])
+def test_metamorph_on_occupied_cells_equals_the_pass_over_all_cells(dtype):
+    bodies = _bodies()
+    m = _model("metamorph").to(torch.float64 if dtype == torch.float64 else torch.float32)
+    if dtype == torch.bfloat16:
+        m.set_precision("bf16")
+    g = m.graphs(bodies)
+    nodes, glob = [t.to(torch.float64 if dtype == torch.float64 else torch.float32) for t in _inputs(len(bodies))]
+    occupied = g.node_mask
+    results = {}
+    for only in (True, False):
+        m.actor.occupied_only = only
+        m.zero_grad()
+        out, _ = m._run(m.actor, nodes, glob, g)  # [B, 25]
+        (out * occupied).sum().backward()
+        results[only] = (out[occupied].detach(), [p.grad.clone() for p in m.actor.parameters()])
+    (fast, g_fast), (ref, g_ref) = results[True], results[False]
+    tol = {torch.float64: 1e-12, torch.float32: 1e-5, torch.bfloat16: 2e-2}[dtype]
+    assert torch.allclose(fast, ref, atol=tol, rtol=tol)
+    for a, b in zip(g_fast, g_ref):
+        assert torch.allclose(a, b, atol=tol * max(1.0, b.abs().max().item()), rtol=tol)
+    m.actor.occupied_only = True
+
+
+def test_occupied_rows_list_the_filled_cells_and_pad_to_a_scratch_row():
+    bodies = _bodies()
+    g = _model("metamorph").graphs(bodies)
+    rows = g.occupied()
+    assert torch.equal(rows, g.node_mask.reshape(-1).nonzero().flatten())
+    padded = g.occupied(64)
+    assert padded.numel() % 64 == 0 and torch.equal(padded[: rows.numel()], rows)
+    assert (padded[rows.numel():] == g.node_mask.numel()).all()
+    with pytest.raises(ValueError, match="pad_to"):
+        g.occupied(0)
+
+
 def test_typed_linear_equals_per_row_loop():
     torch.manual_seed(0)
     lin = TypedLinear(8, 16, (1, 2, 4))

@@ -167,6 +167,21 @@ class GraphBatch:
             self._cache["slot_mask"] = self.slot_rel >= 0
         return self._cache["slot_mask"]
 
+    def occupied(self, pad_to: int = 1) -> torch.Tensor:
+        """[N] int64 rows of the flattened [B * C] cells that hold a voxel, in order; with
+        ``pad_to`` > 1, N is padded to a multiple of ``pad_to`` with the index B * C (a scratch row
+        past the last cell)."""
+        key = f"occupied-{pad_to}"
+        if key not in self._cache:
+            if pad_to < 1:
+                raise ValueError(f"pad_to must be >= 1, got {pad_to}")
+            rows = self.node_mask.reshape(-1).nonzero().flatten()
+            pad = (-rows.numel()) % pad_to
+            if pad:
+                rows = torch.cat([rows, rows.new_full((pad,), self.node_mask.numel())])
+            self._cache[key] = rows
+        return self._cache[key]
+
     def key_padding(self, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         """[B, 1, 1, C] additive mask of ``dtype`` (that of the attention scores): 0 for non-empty
         cells, -inf for empty ones."""

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from hmlib import morphology as M
-from hmlib.models.common import Decoder, LayerNorm, Linear, cast, mlp, softmax
+from hmlib.models.common import Decoder, LayerNorm, Linear, cast, mlp, shape_bucket, softmax
 from hmlib.models.graph import CELLS, GraphBatch
 
 
@@ -39,10 +39,31 @@ class Block(nn.Module):
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None, return_attn: bool = False
                 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        b, c, d = x.shape
-        q, k, v = self.qkv(self.ln1(x)).view(b, c, 3, self.h, self.dk).permute(2, 0, 3, 1, 4)  # [B,h,C,dk]
+        b, c, _ = x.shape
+        o, attn = self._attend(self.qkv(self.ln1(x)), b, c, mask, return_attn)
+        x = x + self.drop(self.proj(o))
+        x = x + self.drop(self.ff(self.ln2(x)))
+        return x, attn
+
+    def forward_packed(self, h: torch.Tensor, rows: torch.Tensor, b: int, c: int, mask: torch.Tensor
+                       ) -> torch.Tensor:
+        """The block on the occupied cells only. h: [N, d], the rows ``rows`` [N] of the
+        flattened [B * C] cells (row B * C: scratch); mask: additive [B, 1, 1, C] that hides every
+        other cell as a key. Returns [N, d]: the rows :meth:`forward` gives those cells."""
+        d = h.shape[1]
+        qkv = self.qkv(self.ln1(h))  # [N, 3d]
+        full = qkv.new_zeros(b * c + 1, 3 * d).index_copy(0, rows, qkv)[: b * c]
+        o, _ = self._attend(full, b, c, mask, False)  # [B, C, d]
+        o = torch.cat([o.reshape(b * c, d), o.new_zeros(1, d)]).index_select(0, rows)
+        h = h + self.drop(self.proj(o))
+        return h + self.drop(self.ff(self.ln2(h)))
+
+    def _attend(self, qkv: torch.Tensor, b: int, c: int, mask: torch.Tensor | None, return_attn: bool
+                ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Multi-head attention of qkv [B, C, 3d] (or [B * C, 3d]): ([B, C, d], attention [B, h, C, C] or None)."""
+        q, k, v = qkv.view(b, c, 3, self.h, self.dk).permute(2, 0, 3, 1, 4)  # [B,h,C,dk]
         # bfloat16: explicit attention (CPU's bf16 scaled_dot_product_attention is ~4x slower)
-        if return_attn or x.dtype != torch.float32:
+        if return_attn or qkv.dtype != torch.float32:
             s = (q @ k.transpose(-1, -2)) * (1.0 / math.sqrt(self.dk))
             if mask is not None:
                 s = s + mask
@@ -52,9 +73,7 @@ class Block(nn.Module):
             attn = None
             o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask,
                                                dropout_p=self.p if self.training else 0.0)
-        x = x + self.drop(self.proj(o.transpose(1, 2).reshape(b, c, d)))
-        x = x + self.drop(self.ff(self.ln2(x)))
-        return x, attn
+        return o.transpose(1, 2).reshape(b, c, self.h * self.dk), attn
 
 
 EMBED_BIASES: tuple[str, ...] = ("zero", "default")
@@ -86,6 +105,10 @@ class TransformerNet(nn.Module):
     ``identical_layers`` (True: every block starts as a copy of the first, as the layers of
     PyTorch's ``nn.TransformerEncoder``, which the paper's code and the original MetaMorph
     deep-copy from one layer; False: each block drawn on its own)."""
+
+    #: with ``mask_empty``, run the blocks on the occupied cells only (False: on all 25, the
+    #: reference path; the outputs at occupied cells agree to rounding)
+    occupied_only: bool = True
 
     def __init__(self, global_dim: int, node_dim: int = 8, d_model: int = 128, heads: int = 2,
                  n_layers: int = 3, ff: int = 256, dropout: float = 0.0, global_mode: str = "input",
@@ -130,6 +153,8 @@ class TransformerNet(nn.Module):
                      else cast(self.types.weight, x.dtype)[g.types])
         x = self.drop(x)
         mask = g.key_padding(x.dtype) if self.mask_empty else None
+        if self.mask_empty and self.occupied_only and not return_attn:
+            return self._forward_occupied(x, globals_, g, mask), []
         attn = []
         for layer in self.layers:
             x, a = layer(x, mask, return_attn)
@@ -138,6 +163,21 @@ class TransformerNet(nn.Module):
         if self.norm is not None:
             x = self.norm(x)
         return self.decoder(x, self.glob(globals_) if self.glob is not None else None), attn
+
+    def _forward_occupied(self, x: torch.Tensor, globals_: torch.Tensor, g: GraphBatch, mask: torch.Tensor
+                          ) -> torch.Tensor:
+        """forward's blocks and decoder with empty cells masked, computed on the occupied cells
+        only (their outputs are those of the full pass; an empty cell's is the decoder's of a zero
+        state, which the policy never reads). x: [B, C, d] embedded input -> [B, C]."""
+        b, c, d = x.shape
+        rows = g.occupied(shape_bucket(x.dtype))  # [N]
+        h = torch.cat([x.reshape(b * c, d), x.new_zeros(1, d)]).index_select(0, rows)  # [N, d]
+        for layer in self.layers:
+            h = layer.forward_packed(h, rows, b, c, mask)
+        if self.norm is not None:
+            h = self.norm(h)
+        full = h.new_zeros(b * c + 1, d).index_copy(0, rows, h)[: b * c].view(b, c, d)
+        return self.decoder(full, self.glob(globals_) if self.glob is not None else None)
 
 
 #: the options in which each baseline differs from :class:`TransformerNet`'s defaults
