@@ -19,6 +19,17 @@ from hmlib.models.common import Decoder, LayerNorm, Linear, cast, mlp, shape_buc
 from hmlib.models.graph import CELLS, GraphBatch
 
 
+def take_rows(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """Rows ``rows`` [N] (``GraphBatch.occupied``) of x [M, k]; the scratch index M reads zeros."""
+    return torch.cat([x, x.new_zeros(1, x.shape[1])]).index_select(0, rows)
+
+
+def put_rows(y: torch.Tensor, rows: torch.Tensor, m: int) -> torch.Tensor:
+    """y [N, k] placed at the rows ``rows`` [N] of zeros [m, k] (the inverse of :func:`take_rows`;
+    rows at the scratch index m are dropped)."""
+    return y.new_zeros(m + 1, y.shape[1]).index_copy(0, rows, y)[:m]
+
+
 class Block(nn.Module):
     """Pre-LN Transformer block. x: [B, C, d]; mask: additive [B, 1, 1, C] (or None)."""
 
@@ -52,10 +63,8 @@ class Block(nn.Module):
         other cell as a key. Returns [N, d]: the rows :meth:`forward` gives those cells."""
         d = h.shape[1]
         qkv = self.qkv(self.ln1(h))  # [N, 3d]
-        full = qkv.new_zeros(b * c + 1, 3 * d).index_copy(0, rows, qkv)[: b * c]
-        o, _ = self._attend(full, b, c, mask, False)  # [B, C, d]
-        o = torch.cat([o.reshape(b * c, d), o.new_zeros(1, d)]).index_select(0, rows)
-        h = h + self.drop(self.proj(o))
+        o, _ = self._attend(put_rows(qkv, rows, b * c), b, c, mask, False)  # [B, C, d]
+        h = h + self.drop(self.proj(take_rows(o.reshape(b * c, d), rows)))
         return h + self.drop(self.ff(self.ln2(h)))
 
     def _attend(self, qkv: torch.Tensor, b: int, c: int, mask: torch.Tensor | None, return_attn: bool
@@ -171,12 +180,12 @@ class TransformerNet(nn.Module):
         state, which the policy never reads). x: [B, C, d] embedded input -> [B, C]."""
         b, c, d = x.shape
         rows = g.occupied(shape_bucket(x.dtype))  # [N]
-        h = torch.cat([x.reshape(b * c, d), x.new_zeros(1, d)]).index_select(0, rows)  # [N, d]
+        h = take_rows(x.reshape(b * c, d), rows)  # [N, d]
         for layer in self.layers:
             h = layer.forward_packed(h, rows, b, c, mask)
         if self.norm is not None:
             h = self.norm(h)
-        full = h.new_zeros(b * c + 1, d).index_copy(0, rows, h)[: b * c].view(b, c, d)
+        full = put_rows(h, rows, b * c).view(b, c, d)
         return self.decoder(full, self.glob(globals_) if self.glob is not None else None)
 
 
