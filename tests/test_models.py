@@ -435,6 +435,31 @@ def test_bench_and_params_commands_print_json_last(capsys):
     assert last["method"] == "amorpheus" and last["batch"] == 4 and last["threads"] == 1
 
 
+def test_full_pass_switches_only_networks_that_skip_empty_cells(capsys):
+    import json
+
+    from hmlib.bench.model import bench
+    from hmlib.cli import main
+    from hmlib.models import use_full_pass
+
+    m = build("metamorph", 2)
+    assert use_full_pass(m) == 2  # actor and critic
+    assert not m.actor.occupied_only and not m.critic.occupied_only
+    assert build("metamorph", 2).actor.occupied_only  # the instance changed, not the class
+    assert use_full_pass(build("amorpheus", 2)) == 0 and use_full_pass(build("hm-d", 2)) == 0
+    assert use_full_pass(build("amorpheus", 2, mask_empty=True)) == 2
+    row = bench("metamorph", batch=4, infer_batch=4, bodies=2, seconds=0.0, warmup=1, full_pass=True)
+    assert row["cells"] == "all"
+    with pytest.raises(ValueError, match="full-pass"):
+        bench("hm-d", batch=4, infer_batch=4, bodies=2, seconds=0.0, warmup=0, full_pass=True)
+    with pytest.raises(SystemExit, match="full-pass"):
+        main(["bench", "train", "--method", "hm-d", "--profile", "smoke", "--threads", "1", "--no-eval",
+              "--full-pass"])
+    assert main(["bench", "model", "--method", "metamorph", "--batch", "4", "--infer-batch", "4",
+                 "--seconds", "0", "--warmup", "0", "--threads", "1"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["cells"] == "occupied"
+
+
 @pytest.mark.parametrize("method", ["hm-n"])
 def test_training_step_is_deterministic(method):
     torch.set_num_threads(2)

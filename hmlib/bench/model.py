@@ -8,7 +8,9 @@ the per-type row counts change from step to step) and infer_samples_per_s (actor
 measures fp32 and bf16 side by side in one process (the same weights and data, ``--repeats``
 rounds alternating the two, medians), prints one JSON line per precision, and ends with the bf16
 line plus ``speedup_train`` / ``speedup_infer`` over fp32. Where the CPU (or GPU) has no bf16 units,
-bf16 is dropped with a one-line note (``--force-bf16`` keeps it).
+bf16 is dropped with a one-line note (``--force-bf16`` keeps it). ``--full-pass`` times MetaMorph's
+reference pass over all 25 cells instead of its blocks on the occupied cells only (``cells`` in
+the row says which).
 ``python -m hmlib params``: parameter counts of every method (actor + critic and one network).
 """
 from __future__ import annotations
@@ -24,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from hmlib.models import METHODS, build
+from hmlib.models import METHODS, build, use_full_pass
 from hmlib.morphology import sample_body
 
 
@@ -46,6 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--seconds", type=float, default=3.0, help="measuring time per phase")
     parser.add_argument("--warmup", type=int, default=3, help="untimed iterations per phase")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--full-pass", action="store_true",
+                        help="run MetaMorph's blocks on all 25 cells, the reference path (default: on the "
+                             "occupied cells only; same outputs to rounding), for an A/B of the two")
     parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "both"],
                         help="compute precision; both: fp32 and bf16 side by side")
     parser.add_argument("--repeats", type=int, default=5, help="measuring rounds (median; alternating with both)")
@@ -85,18 +90,19 @@ def _timed(fn, warmup: int, seconds: float) -> tuple[float, float, float, int]:
 
 def bench(method: str, batch: int = 170, infer_batch: int = 240, global_dim: int = 2, bodies: int = 15,
           seconds: float = 3.0, warmup: int = 3, seed: int = 0, precision: str = "fp32",
-          repeats: int = 1, device: str = "cpu") -> dict[str, Any]:
+          repeats: int = 1, device: str = "cpu", full_pass: bool = False) -> dict[str, Any]:
     """One benchmark row at ``precision`` (see the module docstring)."""
     return bench_rows(method, batch, infer_batch, global_dim, bodies, seconds, warmup, seed, (precision,), repeats,
-                      device)[0]
+                      device, full_pass)[0]
 
 
 def bench_rows(method: str, batch: int = 170, infer_batch: int = 240, global_dim: int = 2, bodies: int = 15,
                seconds: float = 3.0, warmup: int = 3, seed: int = 0, precisions: tuple[str, ...] = ("fp32",),
-               repeats: int = 1, device: str = "cpu") -> list[dict[str, Any]]:
+               repeats: int = 1, device: str = "cpu", full_pass: bool = False) -> list[dict[str, Any]]:
     """One benchmark row per precision (see the module docstring): ``repeats`` rounds, each timing
     every precision in turn for ``seconds / repeats`` per phase; figures are medians over rounds;
-    ``device`` "cpu" or "cuda" (:mod:`hmlib.device`)."""
+    ``device`` "cpu" or "cuda" (:mod:`hmlib.device`); ``full_pass``: the reference pass over all
+    cells where the method skips empty ones (ValueError where it has none to skip)."""
     from hmlib.device import check_device
     from hmlib.ppo import _to_device
 
@@ -106,6 +112,8 @@ def bench_rows(method: str, batch: int = 170, infer_batch: int = 240, global_dim
     torch.manual_seed(seed)
     rng = random.Random(seed)
     ac = build(method, global_dim).to(dev)
+    if full_pass and not use_full_pass(ac):
+        raise ValueError(f"--full-pass: {method} has no network that skips empty cells (metamorph has)")
     graphs = _to_device(ac.graphs([sample_body(rng) for _ in range(bodies)]), dev)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     gen = np.random.default_rng(seed)
@@ -164,7 +172,8 @@ def bench_rows(method: str, batch: int = 170, infer_batch: int = 240, global_dim
                      "train_cpu_ms_per_step": round(1e3 * r["cpu_train"], 2),
                      "infer_cpu_ms_per_step": round(1e3 * r["cpu_infer"], 2),
                      "threads": torch.get_num_threads(), "device": dev.type, "repeats": repeats,
-                     "global_dim": global_dim, "bodies": bodies, "torch": torch.__version__,
+                     "global_dim": global_dim, "bodies": bodies, "cells": "all" if full_pass else "occupied",
+                     "torch": torch.__version__,
                      "iters": r["iters"]})
     return rows
 
@@ -185,7 +194,8 @@ def run(args: argparse.Namespace) -> int:
                                   getattr(args, "device", "cpu"), force=bool(getattr(args, "force_bf16", False))))
     try:
         rows = bench_rows(args.method, args.batch, args.infer_batch, args.global_dim, args.bodies, args.seconds,
-                          args.warmup, args.seed, precisions, args.repeats, getattr(args, "device", "cpu"))
+                          args.warmup, args.seed, precisions, args.repeats, getattr(args, "device", "cpu"),
+                          bool(getattr(args, "full_pass", False)))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

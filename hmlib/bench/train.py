@@ -20,6 +20,8 @@ object (with ``precision``):
 - ``seconds_per_iteration``; ``rollout_s``, ``update_s``, ``eval_s`` (one evaluation);
 - ``est_train_hours`` / ``est_transfer_hours`` / ``est_run_hours``: the profile's training run,
   fine-tuning (10/15 of the bodies) and their sum, from these timings (evaluations included);
+- ``cells``: "occupied" (the default path: MetaMorph's blocks on the occupied cells only) or "all"
+  (``--full-pass``: the reference pass over all 25 cells, for an A/B of the two);
 - ``threads``, ``method``, ``profile``, ``task``, ``num_envs``, ``batch``, ``gradient_steps``.
 """
 from __future__ import annotations
@@ -34,6 +36,10 @@ import numpy as np
 
 import hmlib
 from hmlib.config import get_profile, threads_from_env
+
+
+FULL_PASS_ERROR = ("--full-pass: {method} has no network that skips empty cells (metamorph has; amorpheus "
+                   "with model.mask_empty=True in its profile)")
 
 
 def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
@@ -51,6 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--timed-steps", type=int, default=None,
                         help="time only about this many gradient steps (one epoch over the rollout's first "
                              "time steps) and scale to the full update's")
+    parser.add_argument("--full-pass", action="store_true",
+                        help="run MetaMorph's blocks on all 25 cells, the reference path (default: on the "
+                             "occupied cells only; same outputs to rounding), for an A/B of the two")
     from hmlib.device import add_device_argument
     from hmlib.precision import add_force_bf16_argument
 
@@ -95,6 +104,12 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit("error: give --timed-epochs or --timed-steps, not both")
         if args.timed_steps < 1:
             raise SystemExit("error: --timed-steps must be >= 1")
+    if args.full_pass:
+        from hmlib.experiments import build_model
+        from hmlib.models import use_full_pass
+
+        if not use_full_pass(build_model(args.method, 2, dict(prof.model_overrides))):
+            raise SystemExit("error: " + FULL_PASS_ERROR.format(method=args.method))
     try:
         device = check_device(args.device)
     except ValueError as exc:
@@ -124,6 +139,7 @@ def _measure(args: argparse.Namespace, prof: Any, threads: int, precision: str, 
 
     from hmlib.device import sim_arch
     from hmlib.experiments import build_model, make_vecenv, run_evaluator
+    from hmlib.models import use_full_pass
     from hmlib.ppo import PPOTrainer
 
     torch.manual_seed(args.seed)
@@ -134,6 +150,8 @@ def _measure(args: argparse.Namespace, prof: Any, threads: int, precision: str, 
         timed_cfg = replace(cfg, n_epochs=1)
     env = make_vecenv(args.task, bodies, cfg.n_envs, args.seed, threads, sim_arch(device))
     model = build_model(args.method, env.global_dim, dict(prof.model_overrides)).to(device)
+    if args.full_pass:
+        use_full_pass(model)
     trainer = PPOTrainer(env, model, bodies, cfg, seed=args.seed, device=device)
     trainer.reset_envs(args.seed)
     # warm-up: compile the simulator kernels and touch every code path once
@@ -187,5 +205,6 @@ def _measure(args: argparse.Namespace, prof: Any, threads: int, precision: str, 
         "update_s": round(update_s / n_iter, 3), "eval_s": round(eval_s, 3),
         "est_train_hours": round(train_h, 4), "est_transfer_hours": round(transfer_h, 4),
         "est_run_hours": round(train_h + transfer_h, 4),
+        "cells": "all" if args.full_pass else "occupied",
         "threads": threads, "device": device, "torch": torch.__version__, "version": hmlib.__version__,
     }

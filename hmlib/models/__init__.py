@@ -14,7 +14,7 @@ from hmlib import ALL_METHODS
 from hmlib.models.graph import GraphBatch, RelationLayout, make_graph_batch, relation_layout
 from hmlib.models.hgt import HeteroMorpheus
 from hmlib.models.policy import ActorCritic
-from hmlib.models.transformer import AMORPHEUS, METAMORPH, TransformerNet, amorpheus, metamorph
+from hmlib.models.transformer import AMORPHEUS, METAMORPH, TransformerNet, amorpheus, metamorph, use_full_pass
 
 HM_KINDS = {"hm-n": "n", "hm-d": "d", "hm-nd": "nd"}
 METHODS: tuple[str, ...] = ALL_METHODS  # every method the models provide (hmlib's one registry)
@@ -25,7 +25,7 @@ _BASELINES: dict[str, tuple[Any, dict[str, Any]]] = {"amorpheus": (amorpheus, AM
                                                      "metamorph": (metamorph, METAMORPH)}
 
 __all__ = ["ActorCritic", "GraphBatch", "METHODS", "build", "default_options", "make_graph_batch",
-           "relation_layout", "RelationLayout", "n_params"]
+           "relation_layout", "RelationLayout", "n_params", "use_full_pass"]
 
 
 def _options(fn: Any) -> dict[str, inspect.Parameter]:

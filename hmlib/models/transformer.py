@@ -189,6 +189,16 @@ class TransformerNet(nn.Module):
         return self.decoder(full, self.glob(globals_) if self.glob is not None else None)
 
 
+def use_full_pass(model: nn.Module) -> int:
+    """Switch every :class:`TransformerNet` in ``model`` that masks empty cells to the reference
+    pass over all cells (``occupied_only = False`` on the instance; same outputs to rounding, for
+    A/B benchmarks). Returns how many networks were switched (0: nothing in ``model`` skips cells)."""
+    nets = [m for m in model.modules() if isinstance(m, TransformerNet) and m.mask_empty]
+    for m in nets:
+        m.occupied_only = False
+    return len(nets)
+
+
 #: the options in which each baseline differs from :class:`TransformerNet`'s defaults
 AMORPHEUS: dict = dict(d_model=128, heads=2, n_layers=3, ff=256, global_mode="input", pos_embedding=False,
                        mask_empty=False, final_norm=True, decoder_hidden=())
