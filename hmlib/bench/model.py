@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from hmlib.bench import FULL_PASS_ERROR, add_full_pass_argument
 from hmlib.models import METHODS, build, use_full_pass
 from hmlib.morphology import sample_body
 
@@ -48,9 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--seconds", type=float, default=3.0, help="measuring time per phase")
     parser.add_argument("--warmup", type=int, default=3, help="untimed iterations per phase")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--full-pass", action="store_true",
-                        help="run MetaMorph's blocks on all 25 cells, the reference path (default: on the "
-                             "occupied cells only; same outputs to rounding), for an A/B of the two")
+    add_full_pass_argument(parser)
     parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "both"],
                         help="compute precision; both: fp32 and bf16 side by side")
     parser.add_argument("--repeats", type=int, default=5, help="measuring rounds (median; alternating with both)")
@@ -113,7 +112,7 @@ def bench_rows(method: str, batch: int = 170, infer_batch: int = 240, global_dim
     rng = random.Random(seed)
     ac = build(method, global_dim).to(dev)
     if full_pass and not use_full_pass(ac):
-        raise ValueError(f"--full-pass: {method} has no network that skips empty cells (metamorph has)")
+        raise ValueError(FULL_PASS_ERROR.format(method=method))
     graphs = _to_device(ac.graphs([sample_body(rng) for _ in range(bodies)]), dev)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     gen = np.random.default_rng(seed)

@@ -35,11 +35,8 @@ from typing import Any
 import numpy as np
 
 import hmlib
+from hmlib.bench import FULL_PASS_ERROR, add_full_pass_argument
 from hmlib.config import get_profile, threads_from_env
-
-
-FULL_PASS_ERROR = ("--full-pass: {method} has no network that skips empty cells (metamorph has; amorpheus "
-                   "with model.mask_empty=True in its profile)")
 
 
 def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
@@ -57,9 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--timed-steps", type=int, default=None,
                         help="time only about this many gradient steps (one epoch over the rollout's first "
                              "time steps) and scale to the full update's")
-    parser.add_argument("--full-pass", action="store_true",
-                        help="run MetaMorph's blocks on all 25 cells, the reference path (default: on the "
-                             "occupied cells only; same outputs to rounding), for an A/B of the two")
+    add_full_pass_argument(parser)
     from hmlib.device import add_device_argument
     from hmlib.precision import add_force_bf16_argument
 
