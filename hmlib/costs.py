@@ -2,12 +2,14 @@
 
 The table is ``hmlib/data/measured_cost.csv``, one row per (CPU kind, profile, method): seconds per
 PPO iteration and per deterministic evaluation of the 15 training bodies (Walker-v0, one thread),
-with the precision, date and command of the measurement. Three kinds of CPU:
+with the precision, date and command of the measurement. Four kinds of CPU:
 
 - ``amx``: a CPU with AMX bf16 matrix units (amx_bf16; measured on an Intel Xeon), where
   ``precision="auto"`` trains in bf16;
 - ``avx512-bf16``: a CPU with AVX-512 bf16 instructions but no AMX (avx512_bf16; measured on an AMD
-  EPYC, Zen 4), where it trains in bf16 too, at about 1.7x the ``amx`` kind's time;
+  EPYC, Zen 4), where it trains in bf16 too, at about 1.6x the ``amx`` kind's time;
+- ``zen5``: the same instructions on full-width 512-bit units (measured on an AMD EPYC, Zen 5; told
+  from Zen 4 by the ``avx_vnni`` flag that Zen 4 lacks), bf16, about twice as fast as Zen 4;
 - ``avx2``: a CPU with neither (measured on an AMD EPYC, Zen 3, AVX2 only), where it trains in fp32.
 
 :func:`machine_kind` says which this machine is (``HMLIB_CPU_BF16`` overrides the detection, see
@@ -25,6 +27,7 @@ COST_FILE = Path(__file__).resolve().parent / "data" / "measured_cost.csv"
 CPU_KINDS: dict[str, str] = {
     "amx": "a CPU with AMX bf16 matrix units (bf16; measured on an Intel Xeon)",
     "avx512-bf16": "a CPU with AVX-512 bf16 but no AMX (bf16; measured on an AMD EPYC, Zen 4)",
+    "zen5": "a CPU with AVX-512 bf16 and AVX-VNNI but no AMX (bf16; measured on an AMD EPYC, Zen 5)",
     "avx2": "a CPU without bf16 units (fp32; measured on an AMD EPYC, Zen 3, AVX2)",
 }
 COLUMNS = ("cpu_kind", "profile", "method", "precision", "s_per_iteration", "eval_s", "measured", "how")
@@ -46,14 +49,16 @@ class Cost:
 
 def machine_kind() -> str:
     """This machine's CPU kind: "avx2" where it counts as having no bf16 units
-    (:func:`hmlib.precision.cpu_has_bf16`), "avx512-bf16" where it lists avx512_bf16 but not
-    amx_bf16, else "amx"."""
+    (:func:`hmlib.precision.cpu_has_bf16`); where it lists avx512_bf16 but not amx_bf16, "zen5" if
+    it also lists avx_vnni, else "avx512-bf16"; else "amx"."""
     from hmlib import precision
 
     if not precision.cpu_has_bf16():
         return "avx2"
     flags = precision.cpu_bf16_flags()
-    return "avx512-bf16" if flags and "amx_bf16" not in flags else "amx"
+    if flags and "amx_bf16" not in flags:
+        return "zen5" if "avx_vnni" in precision.cpu_flags() else "avx512-bf16"
+    return "amx"
 
 
 def check_kind(kind: str) -> str:

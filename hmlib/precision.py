@@ -41,18 +41,22 @@ def check(precision: str) -> str:
 
 
 @functools.lru_cache(maxsize=1)
-def cpu_bf16_flags() -> tuple[str, ...]:
-    """The bf16 matrix-unit flags this CPU lists in /proc/cpuinfo (empty where it lists none or
-    the file does not exist)."""
+def cpu_flags() -> frozenset[str]:
+    """Every flag this CPU lists in /proc/cpuinfo (empty where the file does not exist)."""
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
-        return ()
-    flags: set[str] = set()
+        return frozenset()
     for line in text.splitlines():
         if line.startswith("flags"):
-            flags.update(line.split(":", 1)[1].split())
-            break
+            return frozenset(line.split(":", 1)[1].split())
+    return frozenset()
+
+
+def cpu_bf16_flags() -> tuple[str, ...]:
+    """The bf16 matrix-unit flags (:data:`BF16_CPU_FLAGS`) this CPU lists in /proc/cpuinfo (empty
+    where it lists none or the file does not exist)."""
+    flags = cpu_flags()
     return tuple(f for f in BF16_CPU_FLAGS if f in flags)
 
 

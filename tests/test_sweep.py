@@ -155,10 +155,14 @@ def test_costs_are_per_cpu_kind_and_the_plan_picks_this_machines(monkeypatch, ca
     for kind in costs.CPU_KINDS:             # every kind measured the paper's iteration of every method
         assert all(costs.cost("cpu", m, kind).measured for m in ("hm-d", "hm-n", "metamorph", "amorpheus"))
     hm_d = {k: table[k][("cpu", "hm-d")][0] for k in table}
-    assert hm_d["avx2"] > hm_d["avx512-bf16"] > hm_d["amx"]    # fp32 without bf16 units is slowest, AMX fastest
+    assert hm_d["avx2"] > hm_d["avx512-bf16"] > hm_d["amx"]    # fp32 without bf16 units is slowest
+    assert hm_d["avx512-bf16"] > hm_d["zen5"]                   # Zen 5's full-width AVX-512 beats Zen 4's
+    monkeypatch.setattr(precision, "cpu_flags", lambda: frozenset({"avx2", "avx512_bf16", "avx_vnni"}))
     monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ("amx_bf16", "avx512_bf16"))
     assert costs.machine_kind() == "amx"
     monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ("avx512_bf16",))
+    assert costs.machine_kind() == "zen5"
+    monkeypatch.setattr(precision, "cpu_flags", lambda: frozenset({"avx2", "avx512_bf16"}))
     assert costs.machine_kind() == "avx512-bf16"
     monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ())
     assert costs.machine_kind() == "avx2"
