@@ -89,7 +89,7 @@ def validate_results(df: pd.DataFrame, kind: str, source: str = "results") -> pd
         if col not in df.columns:
             df[col] = default
     if df.empty:
-        return df.loc[:, list(RESULT_COLUMNS)].copy()
+        return df.loc[:, list(RESULT_COLUMNS) + [c for c in df.columns if c not in RESULT_COLUMNS]].copy()
     for col in ("seed", "iteration", "body"):
         num = pd.to_numeric(df[col], errors="coerce")
         if num.isna().any() or (num < 0).any() or (num != np.floor(num)).any():
@@ -106,12 +106,13 @@ def validate_results(df: pd.DataFrame, kind: str, source: str = "results") -> pd
     if bad.any():
         raise ValueError(f"{source}: eval_return_stochastic holds non-numbers or infinite values (empty = not measured)")
     df["eval_return_stochastic"] = num.astype("float64")
-    cont = pd.to_numeric(df["continued_from"], errors="coerce")
-    given = df["continued_from"].notna() & (df["continued_from"].astype(str).str.strip() != "")
-    if (cont.isna() & given).any() or (cont < 0).any() or (cont.dropna() != np.floor(cont.dropna())).any():
-        raise ValueError(f"{source}: continued_from must be empty or a non-negative integer (the iteration a "
-                         "run was continued from)")
-    df["continued_from"] = cont.astype("float64")
+    for col, meaning in (("continued_from", "the iteration a run was continued from"),
+                         ("train_iteration", "the training iteration a fine-tuning started from")):
+        num = pd.to_numeric(df[col], errors="coerce")
+        given = df[col].notna() & (df[col].astype(str).str.strip() != "")
+        if (num.isna() & given).any() or (num < 0).any() or (num.dropna() != np.floor(num.dropna())).any():
+            raise ValueError(f"{source}: {col} must be empty or a non-negative integer ({meaning})")
+        df[col] = num.astype("float64")
     df["robots"] = df["robots"].fillna(OPTIONAL_COLUMNS["robots"]).astype(str)
     bad_sets = set(df["robots"]) - set(ROBOT_SETS)
     if bad_sets:

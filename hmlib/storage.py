@@ -50,6 +50,10 @@ RESULT_COLUMNS: tuple[str, ...] = (
     "task", "method", "seed", "profile", "robots", "phase", "iteration", "env_steps", "body", "split",
     "eval_return", "eval_return_stochastic", "precision", "wall_s", "continued_from", "version",
 )
+#: columns of a transfer CSV: the result columns and ``train_iteration``, the training iteration the
+#: fine-tuning started from (a file from before the column reads empty: the profile's last iteration,
+#: the only start there was)
+TRANSFER_COLUMNS: tuple[str, ...] = RESULT_COLUMNS + ("train_iteration",)
 #: columns of a per-iteration PPO diagnostics CSV (``<results>/stats/<train|transfer>/<task>/<method>/seed<S>.csv``):
 #: means over the update's minibatches, the rollout's mean raw reward, episodes ended, seconds
 STATS_COLUMNS: tuple[str, ...] = (
@@ -64,6 +68,12 @@ ATTENTION_COLUMNS: tuple[str, ...] = (
     "reward", "version",
 )
 OPTIONAL_ATTENTION_COLUMNS = ("robots", "train_iteration")
+
+
+def result_columns(kind: str) -> tuple[str, ...]:
+    """The columns a ``kind`` CSV is written with: :data:`TRANSFER_COLUMNS` for "transfer", else
+    :data:`RESULT_COLUMNS`."""
+    return TRANSFER_COLUMNS if kind == "transfer" else RESULT_COLUMNS
 
 
 def result_path(results_dir: str | Path, kind: str, task: str, method: str, seed: int, ext: str = "csv") -> Path:
@@ -102,9 +112,9 @@ def checkpoint_path(checkpoint_dir: str | Path, profile: str, task: str, method:
 # ----------------------------------------------------------------------------- files
 
 #: what rows written before a column existed read as (made with the generated set, no stochastic eval,
-#: not continued from a policy file)
+#: not continued from a policy file, fine-tuned from the training's last iteration)
 LEGACY_DEFAULTS: dict[str, str] = {"robots": "hmlib", "eval_return_stochastic": "", "precision": "fp32",
-                                   "continued_from": ""}
+                                   "continued_from": "", "train_iteration": ""}
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:

@@ -18,7 +18,7 @@ import pandas as pd
 
 from hmlib import EXTENSION_METHODS, METHODS, TASKS
 from hmlib.labels import METHOD_LABELS
-from hmlib.params import METRICS
+from hmlib.params import METRICS, profile_config
 from hmlib.results import OPTIONAL_COLUMNS, load_paper_curves
 
 
@@ -249,7 +249,8 @@ def zero_shot_table(zs: pd.DataFrame, train: pd.DataFrame | None = None,
 
 #: columns of :func:`transfer_table`
 TRANSFER_TABLE_COLUMNS: tuple[str, ...] = (
-    "task", "method", "robots", "seeds", "ours_zero_shot", "ours_zero_shot_std", "ours_stoch_zero_shot",
+    "task", "method", "robots", "seeds", "from_train_iteration", "ours_zero_shot", "ours_zero_shot_std",
+    "ours_stoch_zero_shot",
     "ours_stoch_zero_shot_std", "paper_zero_shot", "iteration", "ours_finetuned", "ours_finetuned_std",
     "ours_stoch_finetuned", "ours_stoch_finetuned_std", "paper_at_iteration", "paper_finetuned")
 
@@ -386,7 +387,8 @@ def _method_key(col: pd.Series) -> pd.Series:
 def transfer_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> pd.DataFrame:
     """Zero-shot (iteration 0) and fine-tuned (last iteration) returns on the unseen bodies, ours
     (deterministic ``ours_*`` and stochastic ``ours_stoch_*``) vs the paper's (its iteration 0, its
-    curve at our last iteration ``paper_at_iteration``, and its iteration 500 ``paper_finetuned``)."""
+    curve at our last iteration ``paper_at_iteration``, and its iteration 500 ``paper_finetuned``);
+    ``from_train_iteration``: the training iteration the fine-tuning started from (:func:`start_iteration`)."""
     det, sto = per_seed_curves(df, "deterministic"), per_seed_curves(df, "stochastic")
     if paper is None:
         paper = load_paper_curves("finetune")
@@ -398,8 +400,10 @@ def transfer_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> pd.Da
         f, fs = c[c["iteration"] == last]["mean_return"], cs[cs["iteration"] == last]["mean_return"]
         p = paper[(paper["task"] == task) & (paper["method"] == method)]
         pz = p[p["iteration"] == 0]["mean_return"]
+        raw = df[(df["task"] == task) & (df["method"] == method) & (df["robots"] == robots)]
         rows.append(dict(
             task=task, method=method, robots=robots, seeds=int(c["seed"].nunique()),
+            from_train_iteration=start_iteration(raw),
             ours_zero_shot=float(z.mean()) if len(z) else math.nan, ours_zero_shot_std=_std(z),
             ours_stoch_zero_shot=float(zs.mean()) if len(zs) else math.nan,
             ours_stoch_zero_shot_std=_std(zs) if len(zs) else math.nan,
@@ -413,6 +417,20 @@ def transfer_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> pd.Da
     if not rows:  # no transfer rows (yet): the table's columns, no row
         return pd.DataFrame(columns=TRANSFER_TABLE_COLUMNS)
     return _order(pd.DataFrame(rows, columns=TRANSFER_TABLE_COLUMNS))
+
+
+def start_iteration(rows: pd.DataFrame) -> float:
+    """The training iteration fine-tuning rows started from (``train_iteration``; rows written before
+    that column existed: their profile's last training iteration, the only start there was); the
+    latest where seeds differ, NaN where unknown."""
+    if rows.empty:
+        return math.nan
+    col = rows["train_iteration"] if "train_iteration" in rows.columns else pd.Series(math.nan, index=rows.index)
+    started = pd.to_numeric(col, errors="coerce")
+    if started.isna().any():
+        last = rows["profile"].map(lambda p: float(getattr(profile_config(str(p)), "iterations", math.nan)))
+        started = started.fillna(last)
+    return float(started.max())
 
 
 def _order(table: pd.DataFrame) -> pd.DataFrame:
@@ -436,7 +454,7 @@ def save_table(table: pd.DataFrame, figures_dir: str | Path, name: str) -> list[
 
 
 #: columns of iteration numbers that are float only because they may be empty (NaN)
-WHOLE_NUMBER_COLUMNS: tuple[str, ...] = ("continued_from",)
+WHOLE_NUMBER_COLUMNS: tuple[str, ...] = ("continued_from", "from_train_iteration")
 
 
 def to_markdown(table: pd.DataFrame, digits: int = 2) -> str:

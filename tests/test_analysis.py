@@ -327,6 +327,21 @@ def test_transfer_table_zero_shot_is_iteration_zero():
     assert empty.empty and tuple(empty.columns) == T.TRANSFER_TABLE_COLUMNS == tuple(T.transfer_table(df).columns)
 
 
+def test_the_transfer_table_says_which_training_iteration_fine_tuning_started_from():
+    from hmlib.config import SMOKE
+    from hmlib.results import validate_results
+
+    df = _rows(kind="transfer", iters=(0, 2))                           # no train_iteration: the profile's last
+    assert T.transfer_table(df)["from_train_iteration"].tolist() == [SMOKE.iterations]
+    legacy = validate_results(df, "transfer")                           # read from a file: the column, empty
+    assert legacy["train_iteration"].isna().all()
+    assert T.transfer_table(legacy)["from_train_iteration"].tolist() == [SMOKE.iterations]
+    assert T.transfer_table(df.assign(train_iteration=2))["from_train_iteration"].tolist() == [2]
+    assert "| 2 |" in T.to_markdown(T.transfer_table(df.assign(train_iteration=2)))
+    with pytest.raises(ValueError, match="train_iteration must be empty or a non-negative integer"):
+        validate_results(df.assign(train_iteration="fifty"), "transfer")
+
+
 def test_tables_are_saved(tmp_path, params):
     t = T.final_returns_table(R.load_results(params, "train"))
     assert list(t["task"].unique()) == ["Walker-v0", "Pusher-v0"]  # paper order

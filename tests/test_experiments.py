@@ -164,7 +164,8 @@ def test_smoke_runs_log_ppo_diagnostics_per_iteration(smoke_run):
 def test_smoke_transfer_rows(smoke_run):
     _, _, transfer_csv, _ = smoke_run
     rows = _rows(transfer_csv)
-    assert tuple(rows[0].keys()) == storage.RESULT_COLUMNS
+    assert tuple(rows[0].keys()) == storage.TRANSFER_COLUMNS
+    assert {r["train_iteration"] for r in rows} == {str(SMOKE.iterations)}  # from the finished training
     evals = list(range(0, SMOKE.finetune_iterations + 1, SMOKE.eval_interval))
     assert sorted({int(r["iteration"]) for r in rows}) == evals
     assert len(rows) == len(evals) * SMOKE.n_unseen_bodies

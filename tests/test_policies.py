@@ -231,6 +231,56 @@ def test_fine_tuning_from_the_policy_file_equals_fine_tuning_from_the_checkpoint
     assert strip[0] and strip[0] == strip[1]
 
 
+def _finetune_rows(path: Path) -> list[dict]:
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in storage.read_rows(path)]
+
+
+def test_fine_tuning_from_an_earlier_training_iteration(tmp_path, capsys):
+    """A training paused at an evaluation (--stop-at) fine-tunes from there, from its checkpoint or
+    its policy file alike; the rows, the table and a resumed fine-tuning keep that start."""
+    from hmlib import tables as T
+    from hmlib.results import read_results
+
+    kw = dict(profile="smoke", threads=1, progress=False)
+    res, ck = tmp_path / "results", tmp_path / "ck"
+    ex.train("Walker-v0", "hm-d", 0, results_dir=res, checkpoint_dir=ck, stop_at=2, **kw)
+    with pytest.raises(ValueError, match="complete training"):                  # the default start: the end
+        ex.transfer("Walker-v0", "hm-d", 0, results_dir=res, checkpoint_dir=ck, **kw)
+    out = ex.transfer("Walker-v0", "hm-d", 0, results_dir=res, checkpoint_dir=ck, from_iteration=2, **kw)
+    rows = _finetune_rows(out)
+    assert rows and {r["train_iteration"] for r in rows} == {"2"}
+    assert tuple(storage.read_rows(out)[0]) == storage.TRANSFER_COLUMNS
+    table = T.transfer_table(read_results(res, "transfer", ["Walker-v0"], ["hm-d"], profile="smoke"))
+    assert table["from_train_iteration"].tolist() == [2.0]
+
+    clone = tmp_path / "clone"                                                  # rows and policy files only
+    import shutil
+    shutil.copytree(res, clone)
+    shutil.rmtree(clone / "transfer")
+    storage.policy_path(clone, "smoke", "Walker-v0", "hm-d", 0, finetune=True).unlink()
+    capsys.readouterr()
+    again = ex.transfer("Walker-v0", "hm-d", 0, results_dir=clone, checkpoint_dir=tmp_path / "none",
+                        from_iteration=2, **kw)
+    assert "starting from the policy file" in capsys.readouterr().out
+    assert _finetune_rows(again) == rows
+
+    ex.train("Walker-v0", "hm-d", 0, results_dir=res, checkpoint_dir=ck, resume=True, **kw)  # on to the end
+    with pytest.raises(ValueError, match="holds training iteration 4.*not iteration 2"):  # both past 2 now
+        ex.transfer("Walker-v0", "hm-d", 0, results_dir=res, checkpoint_dir=ck, from_iteration=2, **kw)
+    with pytest.raises(ValueError, match="fine-tuning from training iteration 2, not 4"):
+        ex.transfer("Walker-v0", "hm-d", 0, results_dir=res, checkpoint_dir=ck, resume=True, **kw)
+
+
+@pytest.mark.parametrize("n, source, problem", [(3, "latest", "not an evaluation iteration"),
+                                                (5, "latest", "in 1..4"), (0, "latest", "in 1..4"),
+                                                (2, "best", "finished training only")])
+def test_a_bad_fine_tuning_start_is_refused_before_anything_runs(tmp_path, n, source, problem):
+    with pytest.raises(ValueError, match=problem):
+        ex.transfer("Walker-v0", "hm-d", 0, profile="smoke", results_dir=tmp_path / "r", checkpoint_dir=tmp_path / "c",
+                    threads=1, progress=False, from_iteration=n, source=source)
+    assert not (tmp_path / "r").exists() and not (tmp_path / "c").exists()
+
+
 def test_the_sweep_of_a_fresh_clone_never_retrains_a_finished_run_to_fine_tune_it(run, tmp_path):
     from hmlib import grid
 

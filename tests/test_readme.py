@@ -63,6 +63,10 @@ def test_the_progress_table_names_each_seeds_last_iteration_of_the_profile(tmp_p
     assert "| Walker-v0 | paper | s0 20, s1 10; fine-tuned s0 10 |" in readme.results_block(tmp_path)
     # the transfer file's quick rows are of our generated robots, not Walker-v0's default (the paper's)
     assert readme.progress_table(tmp_path, profile="quick").loc[0, "hm-d"] == "-"
+    ft = tmp_path / "transfer" / "Walker-v0" / "hm-d" / "seed0.csv"   # a fine-tuning from training iteration 50
+    pd.read_csv(ft).assign(train_iteration=50).to_csv(ft, index=False)
+    assert readme.progress_table(tmp_path).set_index("task").loc["Walker-v0", "hm-d"] == \
+        "s0 20, s1 10; fine-tuned s0 10 (from 50)"
 
 
 def test_the_costs_block_names_the_widest_spread_between_cpu_kinds(monkeypatch):

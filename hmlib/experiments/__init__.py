@@ -15,7 +15,7 @@ these, :mod:`hmlib.experiments.commands`; the grid of runs is :mod:`hmlib.sweep`
   ``<results>/zeroshot/...`` with the training iteration (the zero-shot curve).
 - :func:`zero_shot`: the same zero-shot evaluation of one checkpoint (latest or best), for runs
   whose curve lacks it (rows for the checkpoint's iteration).
-- :func:`transfer`: the trained (final) policy evaluated zero-shot on the unseen bodies (iteration 0,
+- :func:`transfer`: the trained policy (final, or at ``from_iteration``) evaluated zero-shot on the unseen bodies (iteration 0,
   no update, frozen observation statistics; with node_stats="body" the unseen bodies' own
   statistics are first gathered from a rollout of the frozen policy), then fine-tuned on them
   (shared statistics stay frozen; per-body ones keep updating, as the original's VecNormalize);
@@ -31,7 +31,8 @@ these, :mod:`hmlib.experiments.commands`; the grid of runs is :mod:`hmlib.sweep`
 ``device`` ("cpu" | "cuda", :mod:`hmlib.device`) selects both the simulator's Taichi arch and
 torch's device.
 
-Results CSV columns: :data:`hmlib.storage.RESULT_COLUMNS` (one row per evaluation and body; ``eval_return`` is
+Results CSV columns: :data:`hmlib.storage.RESULT_COLUMNS` (transfer: :data:`hmlib.storage.TRANSFER_COLUMNS`,
+with the training iteration the fine-tuning started from; one row per evaluation and body; ``eval_return`` is
 the mean over that body's evaluation episodes: 1, or ``catcher_eval_episodes`` on Catcher-v0).
 A CSV may hold rows of several profiles and robot sets (filter on ``profile`` and ``robots``); a
 run only ever rewrites the rows of its own (profile, robots). Every run records its robot set

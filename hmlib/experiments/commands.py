@@ -97,6 +97,11 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     if command in ("transfer", "zeroshot"):
         parser.add_argument("--source", default="latest", choices=list(CHECKPOINT_SOURCES),
                             help="trained weights to evaluate (default latest = final)")
+    if command == "transfer":
+        parser.add_argument("--from-iteration", type=pos_int, default=None, metavar="N",
+                            help="fine-tune from training iteration N, an evaluated one before the end (the "
+                                 "training checkpoint or policy file of a run paused there with --stop-at N); "
+                                 "default: the finished training")
     if command in ("zeroshot", "attention"):
         add_precision_argument(parser)
     if command == "attention":
@@ -138,7 +143,8 @@ def run(args: argparse.Namespace) -> int:
             zero_shot(args.task, args.method, args.seed, source=args.source, precision=args.precision, **common)
         elif cmd == "transfer":
             transfer(args.task, args.method, args.seed, resume=args.resume, overwrite=args.overwrite,
-                     source=args.source, progress=not args.no_progress, stop_at=args.stop_at, **common)
+                     source=args.source, progress=not args.no_progress, stop_at=args.stop_at,
+                     from_iteration=args.from_iteration, **common)
         elif cmd == "attention":
             attention(args.task, args.method, args.seed, body=args.body, split=args.split, layer=args.layer,
                       net=args.net, source=args.source, max_steps=args.max_steps, precision=args.precision,

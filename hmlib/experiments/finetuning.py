@@ -14,15 +14,16 @@ from hmlib.experiments.identity import RunIdentity
 from hmlib.experiments.loop import (Stage, check_stop_at, complete_in_results, paused_note, ppo_loop,
                                     prepare_stage, stopped_early)
 from hmlib.robots import resolve_robots
-from hmlib.storage import checkpoint_path, load_checkpoint, policy_path, read_status, result_path, stats_path
+from hmlib.storage import (checkpoint_path, load_checkpoint, policy_path, read_status, result_columns, result_path,
+                           stats_path)
 
 
 def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", results_dir: str | Path = "results",
              checkpoint_dir: str | Path = "checkpoints", resume: bool = False, overwrite: bool = False,
              source: str = "latest", threads: int | None = None, device: str = "cpu",
              progress: bool = True, iterations: int | None = None, robots: str | None = None,
-             overrides: Any = None, stop_at: int | None = None) -> Path:
-    """Zero-shot + fine-tuning of a complete training run on the unseen bodies; returns the CSV path.
+             overrides: Any = None, stop_at: int | None = None, from_iteration: int | None = None) -> Path:
+    """Zero-shot + fine-tuning of a trained run on the unseen bodies; returns the CSV path.
 
     ``source``: "latest" (the final weights, default) or "best" (best mean training evaluation).
     Fine-tuning starts from the run's exported policy: its actor and critic rounded to bf16 as the
@@ -38,7 +39,11 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     weight change) before the zero-shot evaluation, and keep updating during fine-tuning, as the
     original's one VecNormalize per robot; the shared statistics stay frozen. ``iterations``,
     ``robots``, ``overrides``: those of the training run (see :func:`hmlib.experiments.train`);
-    ``stop_at``: pause at that fine-tuning iteration, as there."""
+    ``stop_at``: pause at that fine-tuning iteration, as there. ``from_iteration``: the training
+    iteration to start from (None: the profile's last, a complete training); an earlier one must be
+    an evaluated iteration, and the training checkpoint (``latest``, paused there by ``stop_at``) or
+    the policy file must stand at it. Every row records it (``train_iteration``), and a fine-tuning
+    resumes only from the same start."""
     from hmlib.policies import start_weights
     from hmlib.ppo import PPOTrainer, gather_obs_stats
 
@@ -52,19 +57,25 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
                   ck / "finetune_latest.pt", ck / "finetune_best.pt", ck / "finetune.json",
                   iterations=prof.finetune_iterations, seed_code=2,
                   stats_path=stats_path(results_dir, "transfer", task, method, seed),
-                  partial=ck / "finetune_partial.pt")
+                  partial=ck / "finetune_partial.pt", columns=result_columns("transfer"))
     check_stop_at(stop_at, stage, prof)
+    start_iteration = check_from_iteration(from_iteration, source, prof)
     if complete_in_results(stage, results_dir, "transfer", prof, task, method, seed, robots, overwrite):
         return stage.csv_path
     st = read_status(stage.status)
     if resume and st and st.get("complete") and stage.latest.exists():
+        started = load_checkpoint(stage.latest).get("train_iteration", prof.iterations)
+        if started != start_iteration:
+            raise ValueError(f"{stage.latest}: a complete fine-tuning from training iteration {started}, not "
+                             f"{start_iteration}; --overwrite starts it over from {start_iteration}")
         print(f"transfer {task} {method} seed{seed} ({prof.name}, {robots} robots) is complete: nothing to do")
         export_if_missing(results_dir, checkpoint_dir, prof, task, method, seed, finetune=True, robots=robots)
         return stage.csv_path
     start = finetune_start(ck, source, results_dir, prof, task, method, seed, robots,
-                           train_identity(task, method, seed, prof, robots, device))
+                           train_identity(task, method, seed, prof, robots, device), start_iteration)
     bodies = robot_bodies(task, "unseen", prof.n_unseen_bodies, robots)
-    identity = RunIdentity.of("finetune", task, method, seed, prof, bodies, robots, device, source=source)
+    identity = RunIdentity.of("finetune", task, method, seed, prof, bodies, robots, device, source=source,
+                              train_iteration=start_iteration)
     state = prepare_stage(stage, identity, resume, overwrite)
     if stopped_early(stage, state, stop_at):
         return stage.csv_path
@@ -92,36 +103,64 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     return stage.csv_path
 
 
+def check_from_iteration(from_iteration: int | None, source: str, prof: Profile) -> int:
+    """The training iteration a fine-tuning starts from: ``from_iteration`` (None: the profile's
+    last). ValueError unless it is an evaluated iteration in 1..``prof.iterations`` (a multiple of
+    ``prof.eval_interval`` or the last), and for ``source`` "best" the last (the best weights are
+    those of a finished training)."""
+    n, every = prof.iterations, prof.eval_interval
+    if from_iteration is None:
+        return n
+    if not isinstance(from_iteration, int) or isinstance(from_iteration, bool) or not 1 <= from_iteration <= n:
+        raise ValueError(f"--from-iteration must be a training iteration in 1..{n} (profile {prof.name}), "
+                         f"got {from_iteration!r}")
+    if from_iteration % every and from_iteration != n:
+        raise ValueError(f"--from-iteration {from_iteration} is not an evaluation iteration: a training exports "
+                         f"its policy only every {every} iterations (profile {prof.name}) and at its last ({n})")
+    if source != "latest" and from_iteration != n:
+        raise ValueError(f"--source {source} fine-tunes from a finished training only; --from-iteration "
+                         f"{from_iteration} needs --source latest")
+    return from_iteration
+
+
 def finetune_start(ck: Path, source: str, results_dir: str | Path, prof: Profile, task: str, method: str,
-                   seed: int, robots: str, train_identity: RunIdentity) -> dict[str, Any]:
+                   seed: int, robots: str, train_identity: RunIdentity,
+                   train_iteration: int | None = None) -> dict[str, Any]:
     """The policy dict fine-tuning starts from (:mod:`hmlib.policies`, with its critic): made from the
-    complete training checkpoint ``<ck>/<source>.pt`` where it exists, else read from the committed
-    policy file of the finished run (``source`` "latest" only). ValueError saying what to run when
-    there is neither."""
+    training checkpoint ``<ck>/<source>.pt`` where it stands at ``train_iteration`` (None: the
+    profile's last; the training complete there), else read from the committed policy file of the
+    run at that iteration (``source`` "latest" only). ValueError saying what to run when there is
+    neither."""
     from hmlib.policies import from_checkpoint, read
 
-    train_status = read_status(ck / "train.json")
+    at = prof.iterations if train_iteration is None else int(train_iteration)
+    finished = at == prof.iterations
+    train_status = read_status(ck / "train.json") or {}
     src = ck / f"{source}.pt"
-    if src.exists() and (train_status or {}).get("complete"):
+    if src.exists() and (train_status.get("complete") if finished else train_status.get("iteration") == at):
         trained = load_checkpoint(src)
         train_identity.check(trained, src)
-        unseen = robot_bodies(task, "unseen", prof.n_unseen_bodies, robots)
-        return from_checkpoint(trained, [b for b in trained["bodies"].numpy()], unseen, exported_from=source)
+        if int(trained["iteration"]) == at:
+            unseen = robot_bodies(task, "unseen", prof.n_unseen_bodies, robots)
+            return from_checkpoint(trained, [b for b in trained["bodies"].numpy()], unseen, exported_from=source)
     file = policy_path(results_dir, prof.name, task, method, seed, False, robots=robots)
-    retrain = f"run `{run_command('train', task, method, seed, prof.name, robots)}` first"
+    stage = "a complete training run" if finished else f"the training at iteration {at}"
+    retrain = f"run `{run_command('train', task, method, seed, prof.name, robots)}" + \
+        ("` first" if finished else f" --resume --stop-at {at}` first (or fine-tune from where it stands)")
     if source != "latest" or not file.is_file():
-        where = f"{ck} has no complete training checkpoint" + ("" if source != "latest" else
-                                                               f" and there is no policy file {file}")
-        raise ValueError(f"transfer needs a complete training run ({source} weights): {where}; {retrain}")
+        where = f"{ck} has no {'complete training' if finished else f'training checkpoint at iteration {at}'}" + \
+            ("" if source != "latest" else f" and there is no policy file {file}")
+        raise ValueError(f"transfer needs {stage} ({source} weights): {where}; {retrain}")
     data = read(file, method=method, task=task)
     if "critic" not in data:
         raise ValueError(f"transfer needs the trained critic: {file} (policy format {data['format']}) holds the "
                          f"actor only and {ck} has no checkpoint to take it from; {retrain}")
-    if int(data["iteration"]) != prof.iterations or data["phase"] != "train":
-        raise ValueError(f"{file} holds training iteration {data['iteration']} ({data['phase']}), not the finished "
-                         f"run's {prof.iterations}: fine-tuning starts from a complete training; {retrain}")
+    if int(data["iteration"]) != at or data["phase"] != "train":
+        wanted = f"the finished run's {prof.iterations}" if finished else f"iteration {at} (--from-iteration)"
+        raise ValueError(f"{file} holds training iteration {data['iteration']} ({data['phase']}), not {wanted}: "
+                         f"fine-tuning starts from {stage}; {retrain}")
     train_identity.check(dict(data["identity"], bodies=data["train_bodies"].long()), file)
-    print(f"transfer {task} {method} seed{seed}: no training checkpoint in {ck}; starting from the policy file "
-          f"{file} (its bf16 actor and critic and frozen statistics, as a checkpoint start gives them; a fresh "
-          f"optimiser, as always)")
+    print(f"transfer {task} {method} seed{seed}: no training checkpoint at iteration {at} in {ck}; starting from "
+          f"the policy file {file} (its bf16 actor and critic and frozen statistics, as a checkpoint start gives "
+          f"them; a fresh optimiser, as always)")
     return data

@@ -28,24 +28,29 @@ class RunIdentity:
     config: dict[str, Any]  # Profile.to_dict()
     bodies: Any           # torch int64 [n, 5, 5]: the stage's bodies
     source: str | None = None  # fine-tuning: the training weights it started from ("latest" | "best")
+    train_iteration: int | None = None  # fine-tuning: the training iteration it started from
 
     @classmethod
     def of(cls, kind: str, task: str, method: str, seed: int, profile: Profile, bodies: Sequence[np.ndarray],
-           robots: str, device: str = "cpu", source: str | None = None) -> "RunIdentity":
+           robots: str, device: str = "cpu", source: str | None = None,
+           train_iteration: int | None = None) -> "RunIdentity":
         """The identity of a stage of this run on ``device`` (its precision resolved there; the
         profile as ``method`` uses it, :meth:`hmlib.config.Profile.for_method`)."""
         import torch
 
         return cls(kind, task, method, int(seed), profile.name, robots,
                    resolve_precision(profile.ppo.precision, device), profile.for_method(method).to_dict(),
-                   torch.as_tensor(np.stack(bodies).astype(np.int64)), source)
+                   torch.as_tensor(np.stack(bodies).astype(np.int64)), source,
+                   None if train_iteration is None else int(train_iteration))
 
     def to_dict(self) -> dict[str, Any]:
-        """The checkpoint's identity fields (``source`` only for a fine-tuning)."""
+        """The checkpoint's identity fields (``source`` and ``train_iteration`` only for a fine-tuning)."""
         out = dict(kind=self.kind, task=self.task, method=self.method, seed=self.seed, profile=self.profile,
                    robots=self.robots, precision=self.precision, config=self.config, bodies=self.bodies)
         if self.source is not None:
             out["source"] = self.source
+        if self.train_iteration is not None:
+            out["train_iteration"] = self.train_iteration
         return out
 
     def check(self, ck: dict[str, Any], path: Path) -> None:
@@ -63,6 +68,11 @@ class RunIdentity:
         for key in ("kind", "task", "method", "seed", "profile", "robots"):
             if ck.get(key) != getattr(self, key):
                 problems.append(f"{key}: checkpoint has {ck.get(key)!r}, this run wants {getattr(self, key)!r}")
+        if self.train_iteration is not None:  # a fine-tuning from before the field started from the end
+            started = ck.get("train_iteration", (ck.get("config") or {}).get("iterations"))
+            if started != self.train_iteration:
+                problems.append(f"train_iteration: the checkpoint's fine-tuning started from training iteration "
+                                f"{started!r}, this run from {self.train_iteration!r}")
         if ck.get("config") != self.config:
             a, b = _flatten(ck.get("config") or {}), _flatten(self.config)
             diff = config_differences(ck.get("config") or {}, self.config, self.method)

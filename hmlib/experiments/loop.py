@@ -35,7 +35,7 @@ class Stage:
     kind: str              # "train" | "finetune"
     phase: str             # results "phase" column
     split: str             # results "split" column
-    csv_path: Path         # evaluation rows (RESULT_COLUMNS)
+    csv_path: Path         # evaluation rows (``columns``)
     latest: Path           # checkpoint after every evaluation
     best: Path             # checkpoint of the best evaluation
     status: Path           # JSON sidecar (storage.write_status)
@@ -44,6 +44,7 @@ class Stage:
     stats_path: Path       # per-iteration PPO diagnostics (STATS_COLUMNS)
     zeroshot_path: Path | None = None  # zero-shot rows at each evaluation (train only; None: not measured)
     partial: Path | None = None  # checkpoint after every iteration between two evaluations (None: none)
+    columns: tuple[str, ...] = RESULT_COLUMNS  # of csv_path (storage.result_columns of the stage's kind)
 
 
 @dataclass
@@ -81,13 +82,15 @@ def _mark(continued_from: int | None) -> str:
 def eval_rows(identity: RunIdentity, phase: str, split: str, it: int, env_steps: int, det: np.ndarray,
               stoch: np.ndarray | None, wall_s: float, continued_from: int | None = None) -> list[dict[str, Any]]:
     """The :data:`hmlib.storage.RESULT_COLUMNS` rows of one evaluation: det / stoch [n_bodies]
-    (stoch None: not measured; ``continued_from`` as :func:`stats_row`)."""
+    (stoch None: not measured; ``continued_from`` as :func:`stats_row`), with ``train_iteration``
+    (:data:`hmlib.storage.TRANSFER_COLUMNS`) for a fine-tuning's identity."""
+    extra = {} if identity.train_iteration is None else {"train_iteration": str(int(identity.train_iteration))}
     return [dict(task=identity.task, method=identity.method, seed=identity.seed, profile=identity.profile,
                  robots=identity.robots, phase=phase, iteration=it, env_steps=env_steps, body=b,
                  split=split, eval_return=repr(float(det[b])),
                  eval_return_stochastic="" if stoch is None else repr(float(stoch[b])),
                  precision=identity.precision, wall_s=wall_s, continued_from=_mark(continued_from),
-                 version=hmlib.__version__)
+                 version=hmlib.__version__, **extra)
             for b in range(len(det))]
 
 
@@ -105,7 +108,7 @@ class ResultsRecorder:
         stage, ident, cont = self.stage, self.identity, self.continued_from
         w = round(ev.wall_s, 3)
         append_rows(stage.csv_path, eval_rows(ident, stage.phase, stage.split, ev.iteration, ev.env_steps,
-                                              ev.deterministic, ev.stochastic, w, cont), RESULT_COLUMNS)
+                                              ev.deterministic, ev.stochastic, w, cont), stage.columns)
         if ev.zero_shot is not None and stage.zeroshot_path is not None:
             append_rows(stage.zeroshot_path, eval_rows(ident, "zeroshot", "unseen", ev.iteration, ev.env_steps,
                                                        ev.zero_shot, ev.zero_shot_stochastic, w, cont),
@@ -324,14 +327,14 @@ def prepare_stage(stage: Stage, identity: RunIdentity, resume: bool, overwrite: 
         state = newer_partial(stage, identity, state)
         # a partial checkpoint carries the diagnostics rows since the last evaluation, one per iteration
         evaluated = int(state["iteration"]) - len(state.get("pending", ()))
-        for path, columns in ((stage.csv_path, RESULT_COLUMNS), (stage.stats_path, STATS_COLUMNS),
+        for path, columns in ((stage.csv_path, stage.columns), (stage.stats_path, STATS_COLUMNS),
                               (stage.zeroshot_path, RESULT_COLUMNS)):
             if path is not None:
                 drop_rows_after(path, profile, robots, evaluated, columns)
         return state
     if stage.partial is not None:  # left by a run whose evaluation checkpoints are gone: it cannot go on
         stage.partial.unlink(missing_ok=True)
-    dropped = drop_rows_after(stage.csv_path, profile, robots, -1)
+    dropped = drop_rows_after(stage.csv_path, profile, robots, -1, stage.columns)
     drop_rows_after(stage.stats_path, profile, robots, -1, STATS_COLUMNS)
     if stage.zeroshot_path is not None:
         drop_rows_after(stage.zeroshot_path, profile, robots, -1)
