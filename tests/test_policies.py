@@ -268,7 +268,26 @@ def test_fine_tuning_from_an_earlier_training_iteration(tmp_path, capsys):
     with pytest.raises(ValueError, match="holds training iteration 4.*not iteration 2"):  # both past 2 now
         ex.transfer("Walker-v0", "hm-d", 0, results_dir=res, checkpoint_dir=ck, from_iteration=2, **kw)
     with pytest.raises(ValueError, match="fine-tuning from training iteration 2, not 4"):
-        ex.transfer("Walker-v0", "hm-d", 0, results_dir=res, checkpoint_dir=ck, resume=True, **kw)
+        ex.transfer("Walker-v0", "hm-d", 0, results_dir=res, checkpoint_dir=ck, resume=True, from_iteration=4, **kw)
+    capsys.readouterr()                                     # --resume alone goes on with the fine-tuning's start
+    ex.transfer("Walker-v0", "hm-d", 0, results_dir=res, checkpoint_dir=ck, resume=True, **kw)
+    assert "is complete: nothing to do" in capsys.readouterr().out
+
+
+def test_a_fine_tuning_from_an_earlier_iteration_resumes_after_its_training_went_on(tmp_path):
+    """Paused at fine-tuning iteration 1, its training then finished: --resume needs no start policy
+    at iteration 2 any more and ends with the rows of an uninterrupted fine-tuning."""
+    kw = dict(profile="smoke", threads=1, progress=False)
+    whole, split = tmp_path / "whole", tmp_path / "split"
+    for root in (whole, split):
+        ex.train("Walker-v0", "hm-d", 0, results_dir=root / "r", checkpoint_dir=root / "c", stop_at=2, **kw)
+    ex.transfer("Walker-v0", "hm-d", 0, results_dir=whole / "r", checkpoint_dir=whole / "c", from_iteration=2, **kw)
+    ex.transfer("Walker-v0", "hm-d", 0, results_dir=split / "r", checkpoint_dir=split / "c", from_iteration=2,
+                stop_at=1, **kw)
+    ex.train("Walker-v0", "hm-d", 0, results_dir=split / "r", checkpoint_dir=split / "c", resume=True, **kw)
+    out = ex.transfer("Walker-v0", "hm-d", 0, results_dir=split / "r", checkpoint_dir=split / "c", resume=True, **kw)
+    ref = storage.result_path(whole / "r", "transfer", "Walker-v0", "hm-d", 0)
+    assert _finetune_rows(out) == _finetune_rows(ref) and {r["train_iteration"] for r in _finetune_rows(out)} == {"2"}
 
 
 @pytest.mark.parametrize("n, source, problem", [(3, "latest", "not an evaluation iteration"),

@@ -42,8 +42,8 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     ``stop_at``: pause at that fine-tuning iteration, as there. ``from_iteration``: the training
     iteration to start from (None: the profile's last, a complete training); an earlier one must be
     an evaluated iteration, and the training checkpoint (``latest``, paused there by ``stop_at``) or
-    the policy file must stand at it. Every row records it (``train_iteration``), and a fine-tuning
-    resumes only from the same start."""
+    the policy file must stand at it. Every row records it (``train_iteration``); ``resume`` goes on
+    from the start the fine-tuning began with (None) and refuses another."""
     from hmlib.policies import start_weights
     from hmlib.ppo import PPOTrainer, gather_obs_stats
 
@@ -60,6 +60,9 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
                   partial=ck / "finetune_partial.pt", columns=result_columns("transfer"))
     check_stop_at(stop_at, stage, prof)
     start_iteration = check_from_iteration(from_iteration, source, prof)
+    resuming = resume and not overwrite and stage.latest.exists()
+    if resuming and from_iteration is None:  # --resume goes on with the start the fine-tuning began from
+        start_iteration = int(load_checkpoint(stage.latest).get("train_iteration", prof.iterations))
     if complete_in_results(stage, results_dir, "transfer", prof, task, method, seed, robots, overwrite):
         return stage.csv_path
     st = read_status(stage.status)
@@ -71,14 +74,19 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
         print(f"transfer {task} {method} seed{seed} ({prof.name}, {robots} robots) is complete: nothing to do")
         export_if_missing(results_dir, checkpoint_dir, prof, task, method, seed, finetune=True, robots=robots)
         return stage.csv_path
-    start = finetune_start(ck, source, results_dir, prof, task, method, seed, robots,
-                           train_identity(task, method, seed, prof, robots, device), start_iteration)
+    # a fresh start needs the trained policy (checked before prepare_stage touches any row); a resumed
+    # fine-tuning has its weights and statistics in its checkpoint, whatever the training did since
+    start = None if resuming else finetune_start(ck, source, results_dir, prof, task, method, seed, robots,
+                                                 train_identity(task, method, seed, prof, robots, device),
+                                                 start_iteration)
     bodies = robot_bodies(task, "unseen", prof.n_unseen_bodies, robots)
     identity = RunIdentity.of("finetune", task, method, seed, prof, bodies, robots, device, source=source,
                               train_iteration=start_iteration)
     state = prepare_stage(stage, identity, resume, overwrite)
     if stopped_early(stage, state, stop_at):
         return stage.csv_path
+    if start is None:  # the model is built from the checkpoint's weights; ppo_loop loads its whole state
+        start = resumed_start(state, task, prof, robots)
     ft_seed = derived_seed(seed, 2)
     env_seed, stats_seed = unseen_seeds(seed)
     seed_everything(env_seed)
@@ -101,6 +109,15 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
                   checkpoint_dir=checkpoint_dir, robots=robots)
     paused_note(stage, trainer.iteration)
     return stage.csv_path
+
+
+def resumed_start(state: dict[str, Any], task: str, prof: Profile, robots: str) -> dict[str, Any]:
+    """The policy dict of a fine-tuning checkpoint ``state`` (its actor, critic and statistics): what
+    a resumed fine-tuning builds its model from before the checkpoint's trainer state replaces them."""
+    from hmlib.policies import from_checkpoint
+
+    return from_checkpoint(state, robot_bodies(task, "train", prof.n_train_bodies, robots),
+                           robot_bodies(task, "unseen", prof.n_unseen_bodies, robots))
 
 
 def check_from_iteration(from_iteration: int | None, source: str, prof: Profile) -> int:
