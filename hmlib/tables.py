@@ -250,9 +250,9 @@ def zero_shot_table(zs: pd.DataFrame, train: pd.DataFrame | None = None,
 #: columns of :func:`transfer_table`
 TRANSFER_TABLE_COLUMNS: tuple[str, ...] = (
     "task", "method", "robots", "seeds", "from_train_iteration", "ours_zero_shot", "ours_zero_shot_std",
-    "ours_stoch_zero_shot",
-    "ours_stoch_zero_shot_std", "paper_zero_shot", "iteration", "ours_finetuned", "ours_finetuned_std",
-    "ours_stoch_finetuned", "ours_stoch_finetuned_std", "paper_at_iteration", "paper_finetuned")
+    "ours_stoch_zero_shot", "ours_stoch_zero_shot_std", "paper_zero_shot", "iteration", "ours_finetuned",
+    "ours_finetuned_std", "ours_stoch_finetuned", "ours_stoch_finetuned_std", "paper_at_iteration",
+    "paper_finetuned")
 
 
 EVAL_ITERATIONS: tuple[int, ...] = tuple(range(10, 101, 10))
@@ -389,6 +389,7 @@ def transfer_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> pd.Da
     (deterministic ``ours_*`` and stochastic ``ours_stoch_*``) vs the paper's (its iteration 0, its
     curve at our last iteration ``paper_at_iteration``, and its iteration 500 ``paper_finetuned``);
     ``from_train_iteration``: the training iteration the fine-tuning started from (:func:`start_iteration`)."""
+    df = _with_optional_columns(df)
     det, sto = per_seed_curves(df, "deterministic"), per_seed_curves(df, "stochastic")
     if paper is None:
         paper = load_paper_curves("finetune")
