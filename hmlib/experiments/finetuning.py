@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
+
+import numpy as np
 
 from hmlib.config import Profile
 from hmlib.device import check_device, sim_arch
@@ -60,14 +62,16 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
                   partial=ck / "finetune_partial.pt", columns=result_columns("transfer"))
     check_stop_at(stop_at, stage, prof)
     start_iteration = check_from_iteration(from_iteration, source, prof)
-    resuming = resume and not overwrite and stage.latest.exists()
+    # the training iteration the fine-tuning to resume began from (None: nothing to resume)
+    started = int(load_checkpoint(stage.latest).get("train_iteration", prof.iterations)) \
+        if resume and stage.latest.exists() else None
+    resuming = started is not None and not overwrite
     if resuming and from_iteration is None:  # --resume goes on with the start the fine-tuning began from
-        start_iteration = int(load_checkpoint(stage.latest).get("train_iteration", prof.iterations))
+        start_iteration = started
     if complete_in_results(stage, results_dir, "transfer", prof, task, method, seed, robots, overwrite):
         return stage.csv_path
     st = read_status(stage.status)
-    if resume and st and st.get("complete") and stage.latest.exists():
-        started = load_checkpoint(stage.latest).get("train_iteration", prof.iterations)
+    if started is not None and st and st.get("complete"):
         if started != start_iteration:
             raise ValueError(f"{stage.latest}: a complete fine-tuning from training iteration {started}, not "
                              f"{start_iteration}; --overwrite starts it over from {start_iteration}")
@@ -86,7 +90,7 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     if stopped_early(stage, state, stop_at):
         return stage.csv_path
     if start is None:  # the model is built from the checkpoint's weights; ppo_loop loads its whole state
-        start = resumed_start(state, task, prof, robots)
+        start = resumed_start(state, task, prof, bodies, robots)
     ft_seed = derived_seed(seed, 2)
     env_seed, stats_seed = unseen_seeds(seed)
     seed_everything(env_seed)
@@ -111,13 +115,14 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     return stage.csv_path
 
 
-def resumed_start(state: dict[str, Any], task: str, prof: Profile, robots: str) -> dict[str, Any]:
-    """The policy dict of a fine-tuning checkpoint ``state`` (its actor, critic and statistics): what
-    a resumed fine-tuning builds its model from before the checkpoint's trainer state replaces them."""
+def resumed_start(state: dict[str, Any], task: str, prof: Profile, unseen: Sequence[np.ndarray],
+                  robots: str) -> dict[str, Any]:
+    """The policy dict of a fine-tuning checkpoint ``state`` (its actor, critic and statistics; unseen:
+    the fine-tuning's bodies, [n, 5, 5] each): what a resumed fine-tuning builds its model from
+    before the checkpoint's trainer state replaces them."""
     from hmlib.policies import from_checkpoint
 
-    return from_checkpoint(state, robot_bodies(task, "train", prof.n_train_bodies, robots),
-                           robot_bodies(task, "unseen", prof.n_unseen_bodies, robots))
+    return from_checkpoint(state, robot_bodies(task, "train", prof.n_train_bodies, robots), unseen)
 
 
 def check_from_iteration(from_iteration: int | None, source: str, prof: Profile) -> int:
