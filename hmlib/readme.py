@@ -114,7 +114,20 @@ def results_block(results_dir: str | Path = "results", profile: str = PROFILE) -
     lines += ["", f"How far each `{profile}` run has gone: per seed, the last evaluated training iteration "
               "(`s0 100`) and that of its fine-tuning on the unseen bodies; `-`: not run yet.", "",
               to_markdown(progress_table(results_dir, profile))]
+    claims = transfer_claims(results_dir, profile)
+    if claims:
+        lines += ["", "Transfer to the unseen bodies (Fig. 4, notebook 02; stochastic, one fine-tuning start per "
+                  "task, the paper's after 1000 training iterations):", "", *(f"- {c}" for c in claims)]
     return "\n".join(lines + ["", END])
+
+
+def transfer_claims(results_dir: str | Path = "results", profile: str = PROFILE) -> list[str]:
+    """:func:`hmlib.tables.transfer_sentences` of ``profile``'s fine-tuning rows on each task's
+    default robot set, from the start most of a task's methods share (notebook 02's default)."""
+    from hmlib import results as R, tables as T
+
+    rows = R.read_results(results_dir, "transfer", TASKS, METHODS, None, profile, "default")
+    return T.transfer_sentences(T.transfer_table(T.select_start(rows)), "stochastic") if len(rows) else []
 
 
 def costs_block() -> str:

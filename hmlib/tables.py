@@ -387,24 +387,25 @@ def _method_key(col: pd.Series) -> pd.Series:
 def transfer_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> pd.DataFrame:
     """Zero-shot (iteration 0) and fine-tuned (last iteration) returns on the unseen bodies, ours
     (deterministic ``ours_*`` and stochastic ``ours_stoch_*``) vs the paper's (its iteration 0, its
-    curve at our last iteration ``paper_at_iteration``, and its iteration 500 ``paper_finetuned``);
-    ``from_train_iteration``: the training iteration the fine-tuning started from (:func:`start_iteration`)."""
+    curve at our last iteration ``paper_at_iteration``, and its iteration 500 ``paper_finetuned``):
+    one row per (task, method, robots, ``from_train_iteration``), the training iteration the
+    fine-tuning started from (:func:`row_starts`), so runs from different starts are never averaged."""
     df = _with_optional_columns(df)
-    det, sto = per_seed_curves(df, "deterministic"), per_seed_curves(df, "stochastic")
     if paper is None:
         paper = load_paper_curves("finetune")
     rows = []
-    for (task, method, robots), c in det.groupby(["task", "method", "robots"], sort=False):
-        cs = sto[(sto["task"] == task) & (sto["method"] == method) & (sto["robots"] == robots)]
+    keys = ["task", "method", "robots", "_start"]
+    for (task, method, robots, start), raw in df.assign(_start=row_starts(df)).groupby(keys, sort=False,
+                                                                                         dropna=False):
+        c, cs = per_seed_curves(raw, "deterministic"), per_seed_curves(raw, "stochastic")
         z, zs = c[c["iteration"] == 0]["mean_return"], cs[cs["iteration"] == 0]["mean_return"]
         last = int(c.groupby("seed")["iteration"].max().min())
         f, fs = c[c["iteration"] == last]["mean_return"], cs[cs["iteration"] == last]["mean_return"]
         p = paper[(paper["task"] == task) & (paper["method"] == method)]
         pz = p[p["iteration"] == 0]["mean_return"]
-        raw = df[(df["task"] == task) & (df["method"] == method) & (df["robots"] == robots)]
         rows.append(dict(
             task=task, method=method, robots=robots, seeds=int(c["seed"].nunique()),
-            from_train_iteration=start_iteration(raw),
+            from_train_iteration=float(start),
             ours_zero_shot=float(z.mean()) if len(z) else math.nan, ours_zero_shot_std=_std(z),
             ours_stoch_zero_shot=float(zs.mean()) if len(zs) else math.nan,
             ours_stoch_zero_shot_std=_std(zs) if len(zs) else math.nan,
@@ -420,18 +421,103 @@ def transfer_table(df: pd.DataFrame, paper: pd.DataFrame | None = None) -> pd.Da
     return _order(pd.DataFrame(rows, columns=TRANSFER_TABLE_COLUMNS))
 
 
-def start_iteration(rows: pd.DataFrame) -> float:
-    """The training iteration fine-tuning rows started from (``train_iteration``; rows written before
-    that column existed: their profile's last training iteration, the only start there was); the
-    latest where seeds differ, NaN where unknown."""
-    if rows.empty:
-        return math.nan
+def row_starts(rows: pd.DataFrame) -> pd.Series:
+    """Per fine-tuning row, the training iteration it started from: ``train_iteration``, or for rows
+    written before that column existed their profile's last training iteration (the only start
+    there was); NaN where unknown. Same index as ``rows``."""
     col = rows["train_iteration"] if "train_iteration" in rows.columns else pd.Series(math.nan, index=rows.index)
-    started = pd.to_numeric(col, errors="coerce")
+    started = pd.to_numeric(col, errors="coerce").astype(float)
     if started.isna().any():
         last = rows["profile"].map(lambda p: float(getattr(profile_config(str(p)), "iterations", math.nan)))
         started = started.fillna(last)
-    return float(started.max())
+    return started
+
+
+def start_iteration(rows: pd.DataFrame) -> float:
+    """The training iteration fine-tuning rows started from (:func:`row_starts`): the latest where
+    runs differ, NaN where unknown or ``rows`` is empty."""
+    return math.nan if rows.empty else float(row_starts(rows).max())
+
+
+def check_start(start: Any) -> str | int:
+    """Validate notebook 02's ``from_iteration``: "common" or a training iteration (an int >= 0)."""
+    if isinstance(start, str) and start == "common":
+        return start
+    if isinstance(start, (int, np.integer)) and not isinstance(start, (bool, np.bool_)) and start >= 0:
+        return int(start)
+    raise ValueError(f"from_iteration must be \"common\" or a training iteration (an integer >= 0), got {start!r}")
+
+
+def common_starts(df: pd.DataFrame) -> dict[str, float]:
+    """Per task, the training iteration that the most methods' fine-tuning started from (ties: the
+    latest): the start at which that task's methods are compared. ``df``: fine-tuning rows."""
+    if df.empty:
+        return {}
+    counts = df.assign(_start=row_starts(df)).groupby(["task", "_start"])["method"].nunique().reset_index()
+    out = {}
+    for task, c in counts.groupby("task", sort=False):
+        out[str(task)] = float(c[c["method"] == c["method"].max()]["_start"].max())
+    return out
+
+
+def select_start(df: pd.DataFrame, start: str | int = "common") -> pd.DataFrame:
+    """The fine-tuning rows of one start per task, so that methods are compared from the same
+    training iteration: ``start`` "common" (per task, :func:`common_starts`) or a training iteration
+    (the rows that started there; a task without such rows drops out)."""
+    start = check_start(start)
+    if df.empty:
+        return df
+    starts = row_starts(df).to_numpy()
+    if start == "common":
+        pick = common_starts(df)
+        wanted = df["task"].map(pick).to_numpy(dtype=float)
+    else:
+        wanted = np.full(len(df), float(start))
+    return df[starts == wanted]
+
+
+def transfer_sentences(table: pd.DataFrame, metric: str = "stochastic") -> list[str]:
+    """Fig. 4's claims in words, from :func:`transfer_table` rows of one start per task
+    (:func:`select_start`): per task, which method has the best zero-shot return, ours and the
+    paper's (the paper: MetaMorph's on Walker-v0 and UpStepper-v0, HM's on the manipulation tasks),
+    then per method the fine-tuning gain since zero-shot, ours against the paper's over the same
+    iterations. ``metric``: "stochastic" (the paper's protocol) or "deterministic"."""
+    if metric not in METRICS:
+        raise ValueError(f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
+    pre = "ours_stoch_" if metric == "stochastic" else "ours_"
+    out = []
+    for task, t in _order(table).groupby("task", sort=False):
+        starts = sorted({int(v) for v in t["from_train_iteration"].dropna()})
+        start = ", ".join(str(v) for v in starts) or "unknown"
+        zero = {m: float(v) for m, v in zip(t["method"], t[pre + "zero_shot"]) if not math.isnan(float(v))}
+        paper = {m: float(v) for m, v in zip(t["method"], t["paper_zero_shot"]) if not math.isnan(float(v))}
+        if zero:
+            listed = ", ".join(f"{METHOD_LABELS.get(m, m)} {v:.2f}" for m, v in zero.items())
+            theirs = ", ".join(f"{METHOD_LABELS.get(m, m)} {v:.2f}" for m, v in paper.items() if m in zero)
+            line = f"{task} zero-shot ({metric}, from training iteration {start}): {listed}"
+            if len(zero) == 1:
+                line += f" (the paper's {theirs}, after 1000 training iterations); " \
+                        f"no other method has fine-tuning rows from this start yet" if theirs else ""
+            else:
+                best = max(zero, key=zero.get)
+                line += f"; best {METHOD_LABELS.get(best, best)}"
+                if len(paper) == len(zero):
+                    p_best = max(paper, key=paper.get)
+                    line += ", as in the paper" if p_best == best else \
+                        f", the paper's best among these is {METHOD_LABELS.get(p_best, p_best)}"
+                    line += f" ({theirs}, after 1000 training iterations)"
+            out.append(line + ".")
+        for r in t.itertuples(index=False):
+            z, f = float(getattr(r, pre + "zero_shot")), float(getattr(r, pre + "finetuned"))
+            label, it = METHOD_LABELS.get(r.method, r.method), int(r.iteration)
+            seeds = f"{int(r.seeds)} seed{'s' if int(r.seeds) > 1 else ''}"
+            line = f"{task} {label} fine-tuning ({seeds}, from training iteration {r.from_train_iteration:.0f}): " \
+                   f"{z:.2f} -> {f:.2f} in {it} iterations ({f - z:+.2f})"
+            pz, pa = float(r.paper_zero_shot), float(r.paper_at_iteration)
+            if not (math.isnan(pz) or math.isnan(pa)):
+                line += f"; the paper's {pz:.2f} -> {pa:.2f} over the same iterations ({pa - pz:+.2f})"
+            out.append(line + ".")
+    return out
 
 
 def _order(table: pd.DataFrame) -> pd.DataFrame:

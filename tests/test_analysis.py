@@ -342,6 +342,49 @@ def test_the_transfer_table_says_which_training_iteration_fine_tuning_started_fr
         validate_results(df.assign(train_iteration="fifty"), "transfer")
 
 
+def test_fine_tuning_from_different_training_iterations_is_never_averaged():
+    def run(method, seed, start, ret):
+        return _rows(kind="transfer", method=method, seed=seed, iters=(0, 2), ret=ret).assign(train_iteration=start)
+
+    df = pd.concat([run("hm-d", 0, 100, lambda it, b: 10.0 + it), run("hm-d", 1, 50, lambda it, b: 1.0 + it),
+                    run("metamorph", 0, 50, lambda it, b: 3.0 + it)])
+    t = T.transfer_table(df)
+    assert t[["method", "from_train_iteration", "seeds"]].values.tolist() == [["hm-d", 100, 1], ["hm-d", 50, 1],
+                                                                              ["metamorph", 50, 1]]
+    assert t["ours_zero_shot"].tolist() == pytest.approx([10.0, 1.0, 3.0])
+    assert T.common_starts(df) == {"Walker-v0": 50}             # the start two methods share
+    common = T.select_start(df)
+    assert sorted(set(zip(common["method"], common["seed"]))) == [("hm-d", 1), ("metamorph", 0)] and len(common) == 8
+    only = T.select_start(df, 100)
+    assert set(only["seed"]) == {0} and set(only["method"]) == {"hm-d"}
+    assert T.select_start(df, 7).empty and T.select_start(df.iloc[:0]).empty
+    assert T.common_starts(pd.concat([run("hm-d", 0, 100, lambda it, b: it), run("metamorph", 0, 50, lambda it, b: it)])) \
+        == {"Walker-v0": 100}                                    # a tie: the latest
+    for bad in ("latest", -1, 2.5, True, None):
+        with pytest.raises(ValueError, match="from_iteration must be"):
+            T.select_start(df, bad)
+
+
+def test_the_transfer_sentences_say_who_leads_zero_shot_and_how_fast_each_fine_tunes():
+    df = pd.concat([_rows(kind="transfer", method="hm-d", iters=(0, 2), ret=lambda it, b: 1.0 + it),
+                    _rows(kind="transfer", method="metamorph", iters=(0, 2), ret=lambda it, b: 3.0 + it / 2)])
+    df = df.assign(eval_return_stochastic=df["eval_return"], train_iteration=50)
+    lines = T.transfer_sentences(T.transfer_table(df))
+    assert len(lines) == 3
+    assert lines[0].startswith("Walker-v0 zero-shot (stochastic, from training iteration 50): HM-D 1.00, MetaMorph 3.00;"
+                               " best MetaMorph, as in the paper (HM-D 4.60, MetaMorph 5.72")
+    assert "HM-D fine-tuning (1 seed, from training iteration 50): 1.00 -> 3.00 in 2 iterations (+2.00)" in lines[1]
+    assert "MetaMorph fine-tuning" in lines[2] and "(+1.00)" in lines[2] and "over the same iterations" in lines[2]
+    flipped = T.transfer_sentences(T.transfer_table(df.assign(eval_return=-df["eval_return"])), "deterministic")
+    assert "best HM-D, the paper's best among these is MetaMorph" in flipped[0]
+    alone = T.transfer_sentences(T.transfer_table(df[df["method"] == "hm-d"]))
+    assert alone[0].endswith("HM-D 1.00 (the paper's HM-D 4.60, after 1000 training iterations); no other method has "
+                             "fine-tuning rows from this start yet.") and len(alone) == 2
+    assert T.transfer_sentences(T.transfer_table(df.iloc[:0])) == []
+    with pytest.raises(ValueError, match="unknown metric"):
+        T.transfer_sentences(T.transfer_table(df), "mean")
+
+
 def test_tables_are_saved(tmp_path, params):
     t = T.final_returns_table(R.load_results(params, "train"))
     assert list(t["task"].unique()) == ["Walker-v0", "Pusher-v0"]  # paper order

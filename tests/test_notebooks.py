@@ -104,6 +104,7 @@ def test_tables_from_fixtures_hold_ours_and_paper(executed):
     ("03_attention", dict(profile="turbo"), "unknown profile 'turbo'"),
     ("01_training_curves", dict(metric="median"), "unknown metric 'median'"),
     ("02_transfer", dict(robots="paper", tasks=["Catcher-v0"]), "Catcher-v0 has no paper robot set"),
+    ("02_transfer", dict(from_iteration="latest"), "from_iteration must be"),
     ("00_tasks_and_robots", dict(results_dir="/nonexistent/results"), "does not exist"),
 ])
 def test_bad_parameter_stops_in_the_first_cells(tmp_path, name, override, message):
