@@ -511,8 +511,11 @@ def transfer_sentences(table: pd.DataFrame, metric: str = "stochastic") -> list[
             z, f = float(getattr(r, pre + "zero_shot")), float(getattr(r, pre + "finetuned"))
             label, it = METHOD_LABELS.get(r.method, r.method), int(r.iteration)
             seeds = f"{int(r.seeds)} seed{'s' if int(r.seeds) > 1 else ''}"
-            line = f"{task} {label} fine-tuning ({seeds}, from training iteration {r.from_train_iteration:.0f}): " \
-                   f"{z:.2f} -> {f:.2f} in {it} iterations ({f - z:+.2f})"
+            line = f"{task} {label} fine-tuning ({seeds}, from training iteration {r.from_train_iteration:.0f}): "
+            if it == 0:
+                out.append(line + f"zero-shot only so far ({z:.2f}), no fine-tuning evaluation yet.")
+                continue
+            line += f"{z:.2f} -> {f:.2f} in {it} iterations ({f - z:+.2f})"
             pz, pa = float(r.paper_zero_shot), float(r.paper_at_iteration)
             if not (math.isnan(pz) or math.isnan(pa)):
                 line += f"; the paper's {pz:.2f} -> {pa:.2f} over the same iterations ({pa - pz:+.2f})"

@@ -380,6 +380,9 @@ def test_the_transfer_sentences_say_who_leads_zero_shot_and_how_fast_each_fine_t
     alone = T.transfer_sentences(T.transfer_table(df[df["method"] == "hm-d"]))
     assert alone[0].endswith("HM-D 1.00 (the paper's HM-D 4.60, after 1000 training iterations); no other method has "
                              "fine-tuning rows from this start yet.") and len(alone) == 2
+    begun = T.transfer_sentences(T.transfer_table(df[df["iteration"] == 0]))
+    assert begun[1].endswith("HM-D fine-tuning (1 seed, from training iteration 50): zero-shot only so far (1.00), "
+                             "no fine-tuning evaluation yet.")
     assert T.transfer_sentences(T.transfer_table(df.iloc[:0])) == []
     with pytest.raises(ValueError, match="unknown metric"):
         T.transfer_sentences(T.transfer_table(df), "mean")
