@@ -451,9 +451,12 @@ def check_start(start: Any) -> str | int:
 def common_starts(df: pd.DataFrame) -> dict[str, float]:
     """Per task, the training iteration that the most methods' fine-tuning started from (ties: the
     latest): the start at which that task's methods are compared. ``df``: fine-tuning rows."""
-    if df.empty:
-        return {}
-    counts = df.assign(_start=row_starts(df)).groupby(["task", "_start"])["method"].nunique().reset_index()
+    return {} if df.empty else _common_starts(df, row_starts(df))
+
+
+def _common_starts(df: pd.DataFrame, starts: pd.Series) -> dict[str, float]:
+    """:func:`common_starts` of ``df`` whose :func:`row_starts` are ``starts``."""
+    counts = df.assign(_start=starts).groupby(["task", "_start"])["method"].nunique().reset_index()
     out = {}
     for task, c in counts.groupby("task", sort=False):
         out[str(task)] = float(c[c["method"] == c["method"].max()]["_start"].max())
@@ -467,13 +470,12 @@ def select_start(df: pd.DataFrame, start: str | int = "common") -> pd.DataFrame:
     start = check_start(start)
     if df.empty:
         return df
-    starts = row_starts(df).to_numpy()
+    starts = row_starts(df)
     if start == "common":
-        pick = common_starts(df)
-        wanted = df["task"].map(pick).to_numpy(dtype=float)
+        wanted = df["task"].map(_common_starts(df, starts)).to_numpy(dtype=float)
     else:
         wanted = np.full(len(df), float(start))
-    return df[starts == wanted]
+    return df[starts.to_numpy() == wanted]
 
 
 def transfer_sentences(table: pd.DataFrame, metric: str = "stochastic") -> list[str]:
