@@ -60,8 +60,9 @@ def progress_table(results_dir: str | Path = "results", profile: str = PROFILE) 
     """Which runs of ``profile`` on each task's default robot set exist and how far they went: one
     row per task, one column per method (columns: task, robots, then :data:`hmlib.METHODS`); a cell
     names, per seed, the last evaluated training iteration ("s0 100") and, after a ";", that of
-    the seed's fine-tuning ("fine-tuned s0 30", with "(from 50)" where it started from a training
-    iteration before the profile's last), and where a training went on from its policy file
+    the seed's fine-tuning ("fine-tuned s0 30"; where one of a cell's fine-tunings started from a
+    training iteration before the profile's last, every seed names its start: "fine-tuned s0 30
+    (from 100), s1 10 (from 50)"), and where a training went on from its policy file
     after its checkpoints were lost, from which iteration ("s0 100 (continued from 90)"); "-"
     where there is no row."""
     from hmlib import results as R
@@ -81,10 +82,11 @@ def progress_table(results_dir: str | Path = "results", profile: str = PROFILE) 
             lambda v: ", ".join(str(int(n)) for n in sorted(v.dropna().unique())))
         started = {key: start_iteration(g) for key, g in df.groupby(["task", "method", "seed"])}
         for (task, method), seeds in last.groupby(level=[0, 1]):
+            name_starts = kind == "transfer" and any(started[key] != final for key in seeds.index)
             parts = []
             for key, it in seeds.items():
                 note = f" (continued from {continued[key]})" if continued[key] else ""
-                if kind == "transfer" and started[key] != final:
+                if name_starts:
                     note += f" (from {started[key]:.0f})"
                 parts.append(f"s{key[2]} {int(it)}{note}")
             cell = ", ".join(parts)

@@ -67,6 +67,11 @@ def test_the_progress_table_names_each_seeds_last_iteration_of_the_profile(tmp_p
     pd.read_csv(ft).assign(train_iteration=50).to_csv(ft, index=False)
     assert readme.progress_table(tmp_path).set_index("task").loc["Walker-v0", "hm-d"] == \
         "s0 20, s1 10; fine-tuned s0 10 (from 50)"
+    second = ft.with_name("seed1.csv")                               # seeds from two starts: each names its own
+    pd.read_csv(ft).assign(seed=1, train_iteration=100).to_csv(second, index=False)
+    assert readme.progress_table(tmp_path).set_index("task").loc["Walker-v0", "hm-d"] == \
+        "s0 20, s1 10; fine-tuned s0 10 (from 50), s1 10 (from 100)"
+    second.unlink()
     claims = readme.transfer_claims(tmp_path)                        # Fig. 4's claims in words, from these rows
     assert len(claims) == 2 and claims[0].startswith("Walker-v0 zero-shot (stochastic, from training iteration 50)")
     assert "HM-D fine-tuning (1 seed, from training iteration 50)" in claims[1] and "in 10 iterations" in claims[1]
