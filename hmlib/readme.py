@@ -133,26 +133,28 @@ def transfer_claims(results_dir: str | Path = "results", profile: str = PROFILE)
 
 
 def costs_block() -> str:
-    """The Markdown between :data:`COSTS_BEGIN` and :data:`COSTS_END` (markers included): per CPU
-    kind and method, seconds per ``cpu`` iteration and the hours of one training run (100
-    iterations with their evaluations) and of its fine-tuning (50), one thread."""
+    """The Markdown between :data:`COSTS_BEGIN` and :data:`COSTS_END` (markers included): one row
+    per CPU kind, one column per method, each cell the seconds per ``cpu`` iteration and the hours
+    of one training run (100 iterations with their evaluations) and of its fine-tuning (50), one
+    thread."""
     from hmlib.config import get_profile
     from hmlib.costs import CPU_KINDS, cost
     from hmlib.grid import stage_seconds
 
     cpu = get_profile("cpu")
     kinds = "; ".join(f"`{k}`: {what}" for k, what in CPU_KINDS.items())
-    lines = [COSTS_BEGIN, "", f"One thread, Walker-v0 ({kinds}). {_spread_sentence()}", "",
-             "| CPU kind | method | s per `cpu` iteration | training run, h | fine-tuning, h |",
-             "|---|---|---|---|---|"]
+    lines = [COSTS_BEGIN, "", f"One thread, Walker-v0 ({kinds}). {_spread_sentence()} Each cell: "
+             "seconds per `cpu` iteration; hours of a training run (100 iterations) + its fine-tuning (50).", "",
+             "| CPU kind | " + " | ".join(METHODS) + " |", "|---|" + "---|" * len(METHODS)]
     for kind in CPU_KINDS:
+        cells = []
         for method in METHODS:
             c = cost("cpu", method, kind)
             train, _ = stage_seconds(cpu, method, "train", kind=kind)
             tune, _ = stage_seconds(cpu, method, "transfer", kind=kind)
-            mark = "" if c.measured else " (extrapolated)"
-            lines.append(f"| {kind} | {method} | {c.s_per_iteration:.0f}{mark} | {train / 3600:.1f} | "
-                         f"{tune / 3600:.1f} |")
+            mark = " (extrapolated)" if not c.measured else ""
+            cells.append(f"{c.s_per_iteration:.0f} s{mark}; {train / 3600:.1f} h + {tune / 3600:.1f} h")
+        lines.append(f"| {kind} | " + " | ".join(cells) + " |")
     return "\n".join(lines + ["", COSTS_END])
 
 

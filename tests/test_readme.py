@@ -32,7 +32,7 @@ def test_a_stale_block_is_rewritten_and_a_readme_without_markers_refused(tmp_pat
     assert main(["readme", "--readme", str(page), "--results-dir", str(ROOT / "results")]) == 0
     text = page.read_text()
     assert "old numbers" not in text and text.startswith("intro\n") and text.endswith("end\n")
-    assert "| Walker-v0 | hm-d | paper | 100 |" in text and "| avx2 | metamorph |" in text
+    assert "| Walker-v0 | hm-d | paper | 100 |" in text and "| avx2 | " in text
     assert readme.update(page, ROOT / "results", check=True)
     page.write_text("no markers\n")
     assert main(["readme", "--readme", str(page)]) == 2 and "lacks a generated block" in capsys.readouterr().err
