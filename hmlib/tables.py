@@ -483,7 +483,7 @@ def transfer_sentences(table: pd.DataFrame, metric: str = "stochastic") -> list[
     (:func:`select_start`): per task, which method has the best zero-shot return, ours and the
     paper's (the paper: MetaMorph's on Walker-v0 and UpStepper-v0, HM's on the manipulation tasks),
     then per method the fine-tuning gain since zero-shot, ours against the paper's over the same
-    iterations. ``metric``: "stochastic" (the paper's protocol) or "deterministic"."""
+    iterations, then the methods ordered by that gain (:func:`_fine_tuning_ranking`). ``metric``: "stochastic" (the paper's protocol) or "deterministic"."""
     if metric not in METRICS:
         raise ValueError(f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
     pre = "ours_stoch_" if metric == "stochastic" else "ours_"
@@ -522,7 +522,35 @@ def transfer_sentences(table: pd.DataFrame, metric: str = "stochastic") -> list[
             if not (math.isnan(pz) or math.isnan(pa)):
                 line += f"; the paper's {pz:.2f} -> {pa:.2f} over the same iterations ({pa - pz:+.2f})"
             out.append(line + ".")
+        ranking = _fine_tuning_ranking(task, t, pre)
+        if ranking:
+            out.append(ranking)
     return out
+
+
+def _fine_tuning_ranking(task: str, t: pd.DataFrame, pre: str) -> str | None:
+    """The methods of one task ordered by their fine-tuning gain since zero-shot, ours beside the
+    paper's over the same iterations; None with fewer than two methods, and a sentence saying so
+    where they have reached different fine-tuning iterations (gains are compared only at one)."""
+    t = t[t["iteration"] > 0]
+    if t["method"].nunique() < 2:
+        return None
+    label = lambda m: METHOD_LABELS.get(m, m)                                  # noqa: E731
+    iters = {m: int(i) for m, i in zip(t["method"], t["iteration"])}
+    if len(set(iters.values())) > 1:
+        reached = ", ".join(f"{label(m)} {i}" for m, i in iters.items())
+        return f"{task} fine-tuning ranking: not yet, the methods have reached different iterations ({reached})."
+    ours = {m: float(getattr(r, pre + "finetuned")) - float(getattr(r, pre + "zero_shot"))
+            for m, r in zip(t["method"], t.itertuples(index=False))}
+    paper = {m: float(r.paper_at_iteration) - float(r.paper_zero_shot)
+             for m, r in zip(t["method"], t.itertuples(index=False))}
+    order = lambda gains: sorted(gains, key=gains.get, reverse=True)          # noqa: E731
+    listed = lambda gains: " > ".join(f"{label(m)} {gains[m]:+.2f}" for m in order(gains))  # noqa: E731
+    line = f"{task} fine-tuning ranking over {next(iter(iters.values()))} iterations (gain since zero-shot): {listed(ours)}"
+    if not any(math.isnan(v) for v in paper.values()):
+        same = order(ours) == order(paper)
+        line += f"; the paper's {listed(paper)}" + (", the same order" if same else ", another order")
+    return line + "."
 
 
 def _order(table: pd.DataFrame) -> pd.DataFrame:

@@ -370,7 +370,15 @@ def test_the_transfer_sentences_say_who_leads_zero_shot_and_how_fast_each_fine_t
                     _rows(kind="transfer", method="metamorph", iters=(0, 2), ret=lambda it, b: 3.0 + it / 2)])
     df = df.assign(eval_return_stochastic=df["eval_return"], train_iteration=50)
     lines = T.transfer_sentences(T.transfer_table(df))
-    assert len(lines) == 3
+    assert len(lines) == 4
+    assert lines[3] == "Walker-v0 fine-tuning ranking over 2 iterations (gain since zero-shot): HM-D +2.00 > " \
+                       "MetaMorph +1.00; the paper's " + lines[3].split("the paper's ")[1]
+    assert lines[3].endswith((", the same order.", ", another order."))
+    apart = df[(df["method"] == "hm-d") | (df["iteration"] < 2)]
+    apart = pd.concat([apart, _rows(kind="transfer", method="metamorph", iters=(1,), ret=lambda it, b: 4.0)
+                       .assign(eval_return_stochastic=4.0, train_iteration=50)])
+    assert T.transfer_sentences(T.transfer_table(apart))[-1] == "Walker-v0 fine-tuning ranking: not yet, the " \
+        "methods have reached different iterations (HM-D 2, MetaMorph 1)."
     assert lines[0].startswith("Walker-v0 zero-shot (stochastic, from training iteration 50): HM-D 1.00, MetaMorph 3.00;"
                                " best MetaMorph, as in the paper (HM-D 4.60, MetaMorph 5.72")
     assert "HM-D fine-tuning (1 seed, from training iteration 50): 1.00 -> 3.00 in 2 iterations (+2.00)" in lines[1]
@@ -381,6 +389,7 @@ def test_the_transfer_sentences_say_who_leads_zero_shot_and_how_fast_each_fine_t
     assert alone[0].endswith("HM-D 1.00 (the paper's HM-D 4.60, after 1000 training iterations); no other method has "
                              "fine-tuning rows from this start yet.") and len(alone) == 2
     begun = T.transfer_sentences(T.transfer_table(df[df["iteration"] == 0]))
+    assert len(begun) == 3                                           # no ranking before an evaluation
     assert begun[1].endswith("HM-D fine-tuning (1 seed, from training iteration 50): zero-shot only so far (1.00), "
                              "no fine-tuning evaluation yet.")
     assert T.transfer_sentences(T.transfer_table(df.iloc[:0])) == []
