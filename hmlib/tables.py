@@ -483,7 +483,8 @@ def transfer_sentences(table: pd.DataFrame, metric: str = "stochastic") -> list[
     (:func:`select_start`): per task, which method has the best zero-shot return, ours and the
     paper's (the paper: MetaMorph's on Walker-v0 and UpStepper-v0, HM's on the manipulation tasks),
     then per method the fine-tuning gain since zero-shot, ours against the paper's over the same
-    iterations, then the methods ordered by that gain (:func:`_fine_tuning_ranking`). ``metric``: "stochastic" (the paper's protocol) or "deterministic"."""
+    iterations, then the methods ordered by that gain (:func:`_fine_tuning_ranking`). ``metric``:
+    "stochastic" (the paper's protocol) or "deterministic"."""
     if metric not in METRICS:
         raise ValueError(f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
     pre = "ours_stoch_" if metric == "stochastic" else "ours_"
@@ -535,22 +536,23 @@ def _fine_tuning_ranking(task: str, t: pd.DataFrame, pre: str) -> str | None:
     t = t[t["iteration"] > 0]
     if t["method"].nunique() < 2:
         return None
-    label = lambda m: METHOD_LABELS.get(m, m)                                  # noqa: E731
     iters = {m: int(i) for m, i in zip(t["method"], t["iteration"])}
     if len(set(iters.values())) > 1:
-        reached = ", ".join(f"{label(m)} {i}" for m, i in iters.items())
+        reached = ", ".join(f"{METHOD_LABELS.get(m, m)} {i}" for m, i in iters.items())
         return f"{task} fine-tuning ranking: not yet, the methods have reached different iterations ({reached})."
-    ours = {m: float(getattr(r, pre + "finetuned")) - float(getattr(r, pre + "zero_shot"))
-            for m, r in zip(t["method"], t.itertuples(index=False))}
-    paper = {m: float(r.paper_at_iteration) - float(r.paper_zero_shot)
-             for m, r in zip(t["method"], t.itertuples(index=False))}
-    order = lambda gains: sorted(gains, key=gains.get, reverse=True)          # noqa: E731
-    listed = lambda gains: " > ".join(f"{label(m)} {gains[m]:+.2f}" for m in order(gains))  # noqa: E731
-    line = f"{task} fine-tuning ranking over {next(iter(iters.values()))} iterations (gain since zero-shot): {listed(ours)}"
+    ours = dict(zip(t["method"], t[pre + "finetuned"].astype(float) - t[pre + "zero_shot"].astype(float)))
+    paper = dict(zip(t["method"], t["paper_at_iteration"].astype(float) - t["paper_zero_shot"].astype(float)))
+    line = (f"{task} fine-tuning ranking over {next(iter(iters.values()))} iterations (gain since zero-shot): "
+            f"{_ranked(ours)}")
     if not any(math.isnan(v) for v in paper.values()):
-        same = order(ours) == order(paper)
-        line += f"; the paper's {listed(paper)}" + (", the same order" if same else ", another order")
+        same = sorted(ours, key=ours.get) == sorted(paper, key=paper.get)
+        line += f"; the paper's {_ranked(paper)}" + (", the same order" if same else ", another order")
     return line + "."
+
+
+def _ranked(gains: dict[str, float]) -> str:
+    """``{"hm-d": 2.0, "metamorph": 1.0}`` -> "HM-D +2.00 > MetaMorph +1.00"."""
+    return " > ".join(f"{METHOD_LABELS.get(m, m)} {gains[m]:+.2f}" for m in sorted(gains, key=gains.get, reverse=True))
 
 
 def _order(table: pd.DataFrame) -> pd.DataFrame:
