@@ -304,8 +304,9 @@ def _parse_value(name: str, annotation: str, text: str, owner: str = "PPOConfig"
 
 
 #: Profile fields that ``--set`` may change besides PPOConfig's (the body counts, e.g. the
-#: original's 12 training robots: ``n_train_bodies=12``)
-PROFILE_OVERRIDES: dict[str, str] = {"n_train_bodies": "int", "n_unseen_bodies": "int"}
+#: original's 12 training robots: ``n_train_bodies=12``; the fine-tuning's length)
+PROFILE_OVERRIDES: dict[str, str] = {"n_train_bodies": "int", "n_unseen_bodies": "int",
+                                     "finetune_iterations": "int"}
 #: ``--set model.<option>=<value>``: an option of the method's network (``hmlib.models.build``
 #: checks the name), e.g. ``model.pos_std=1.0`` (the original's position-embedding scale)
 MODEL_PREFIX = "model."

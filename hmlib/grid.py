@@ -76,7 +76,7 @@ class ChainPlan:
     """What a chain will do: ``run`` (stages in order), ``skipped`` (complete), ``forced`` (start
     over with --overwrite: --rerun, or complete committed rows that must be made again because the
     policy file or the checkpoint is missing), ``from_policy`` (stages continued from the committed
-    policy file, ``train --from-policy``), ``resume_at`` (stage -> iteration its checkpoint or policy
+    policy file, ``train|transfer --from-policy``), ``resume_at`` (stage -> iteration its checkpoint or policy
     file holds), ``reason`` (stage -> why it runs), ``seconds`` (estimate) and whether the estimate
     is measured or scaled."""
     task: str
@@ -102,9 +102,10 @@ def plan_chain(task: str, method: str, seed: int, prof: Profile, stages: Sequenc
                robots: str | None = None, from_policy: bool = False, device: str = "cpu") -> ChainPlan:
     """Decide which of ``stages`` this chain runs (see the module docstring). ``robots``: the
     chain's robot set ("paper" | "hmlib" | None: the task's default, :func:`hmlib.robots.resolve_robots`).
-    ``from_policy``: a part-trained training whose checkpoint is gone continues from its committed
-    policy file (:func:`hmlib.experiments.continuation.continuation_point`; a fresh optimiser, its
-    later rows marked ``continued_from``) instead of starting over; ``device``: where it will run."""
+    ``from_policy``: a part-done training or fine-tuning whose checkpoint is gone continues from its
+    committed policy file (:func:`hmlib.experiments.continuation.continuation_point`; a fresh
+    optimiser, its later rows marked ``continued_from``) instead of starting over; ``device``: where
+    it will run."""
     robots = resolve_robots(task, robots)
     plan = ChainPlan(task, method, seed, robots)
     wanted = [s for s in STAGES if s in stages and (s != "attention" or attention_applies(task, method))]
@@ -127,8 +128,8 @@ def plan_chain(task: str, method: str, seed: int, prof: Profile, stages: Sequenc
         plan.skipped = [s for s in wanted if done[s]]
         for s in plan.run:
             st = state.get(s)
-            policy_at = continuation_point(results_dir, prof, task, method, seed, robots, device) \
-                if s == "train" and from_policy and not st else None
+            policy_at = continuation_point(results_dir, prof, task, method, seed, robots, device, stage=s) \
+                if s in ("train", "transfer") and from_policy and not st else None
             if st and not st.get("complete"):
                 plan.resume_at[s] = int(st.get("iteration", 0))
                 plan.reason[s] = f"resume at iteration {plan.resume_at[s]}"
@@ -142,9 +143,11 @@ def plan_chain(task: str, method: str, seed: int, prof: Profile, stages: Sequenc
             else:
                 plan.reason[s] = "not complete" if s == "attention" else "start (no checkpoint)"
         exported = policy_exported(results_dir, prof.name, task, method, seed, False, robots)
-        needs_trained = [s for s in plan.run  # attention reads the policy file; one with its critic starts fine-tuning
-                         if (s == "attention" and not exported) or (s == "transfer" and not policy_fine_tunable(
-                             results_dir, prof, task, method, seed, robots))]
+        # attention reads the policy file; one with its critic starts fine-tuning (a fine-tuning continued
+        # from its own file needs neither)
+        needs_trained = [s for s in plan.run if (s == "attention" and not exported)
+                         or (s == "transfer" and s not in plan.from_policy
+                             and not policy_fine_tunable(results_dir, prof, task, method, seed, robots))]
         if needs_trained and "train" in plan.skipped and not ck_done["train"]:
             # complete in the committed results, but transfer / attention need its checkpoint or policy
             plan.skipped.remove("train")
@@ -262,8 +265,8 @@ class ChainJob(_Checkpointable):
     ``stages``: what :func:`plan_chain` decided to run, in order; ``forced``: stages started over
     (``--overwrite``) the first time they run (later attempts ``--resume``). ``log_dir``: where
     each stage's log goes (``<stage>.log``); None: the job's own stdout (submitit's log).
-    ``from_policy``: stages run with ``--from-policy`` (a training continued from its committed
-    policy file where its checkpoint is gone; with a checkpoint, the same as ``--resume``).
+    ``from_policy``: stages run with ``--from-policy`` (a training or fine-tuning continued from its
+    committed policy file where its checkpoint is gone; with a checkpoint, the same as ``--resume``).
     ``profile``: the profile name, carrying any PPO overrides (``cpu+node_stats=body``: every stage
     reads them from it); ``robots``: the chain's robot set (None: the task's default), passed to
     every stage as ``--robots``.

@@ -16,8 +16,8 @@ Pusher-v0 and the HM methods). ``python -m hmlib sweep`` (and :func:`sweep`):
    :func:`hmlib.experiments.policy_fine_tunable`): transfer starts from that file; the attention
    analysis still needs the checkpoint.
    Incomplete stages resume from their checkpoint if it is there, else start over, except that
-   with ``from_policy`` a part-trained training continues from its committed policy file (a fresh
-   optimiser; its later rows say ``continued_from``); ``rerun`` forces every selected stage to
+   with ``from_policy`` a part-done training or fine-tuning continues from its committed policy
+   file (a fresh optimiser; its later rows say ``continued_from``); ``rerun`` forces every selected stage to
    start over. The plan (chain, stages to run, stages skipped,
    estimated hours from :mod:`hmlib.costs`, this CPU kind's rows) is printed first; ``dry_run`` stops there.
 2. **runs** each chain as a :class:`ChainJob`, which runs the stages as ``python -m hmlib <stage>``
@@ -77,9 +77,9 @@ def sweep(profile: str = "cpu", tasks: Sequence[str] | None = None, methods: Seq
     ``robots``: the robot set of every chain ("paper" | "hmlib" | None: each task's default);
     ``overrides``: PPO overrides of every run (``["node_stats=body"]``; the profile name carries
     them, ``cpu+node_stats=body``, and every stage gets that name as ``--profile``);
-    ``from_policy``: part-trained trainings whose checkpoints are gone continue from their committed
-    policy files (``train --from-policy``: a fresh optimiser, later rows marked ``continued_from``)
-    instead of starting over."""
+    ``from_policy``: part-done trainings and fine-tunings whose checkpoints are gone continue from
+    their committed policy files (``train|transfer --from-policy``: a fresh optimiser, later rows
+    marked ``continued_from``) instead of starting over."""
     if executor not in EXECUTORS:
         raise ValueError(f"unknown executor {executor!r}; choose one of {', '.join(EXECUTORS)}")
     prof, chains = grid_chains(profile, tasks, methods, seeds, stages, robots, overrides)
@@ -174,9 +174,9 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
                              "(the slurm path's jobs as subprocesses here)")
     parser.add_argument("--rerun", action="store_true", help="start every selected stage over, complete or not")
     parser.add_argument("--from-policy", action="store_true",
-                        help="continue part-trained trainings whose checkpoints are gone from their committed policy "
-                             "files (train --from-policy: a fresh optimiser, later rows say continued_from) instead "
-                             "of starting them over")
+                        help="continue part-done trainings and fine-tunings whose checkpoints are gone from their "
+                             "committed policy files (train|transfer --from-policy: a fresh optimiser, later rows "
+                             "say continued_from) instead of starting them over")
     parser.add_argument("--dry-run", action="store_true", help="print the plan and the commands, run nothing")
     parser.add_argument("--status", action="store_true", help="per chain: done / running / failed / not started")
     parser.add_argument("--detach", action="store_true", help="submitit: return after submission (prints job ids)")

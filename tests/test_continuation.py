@@ -166,3 +166,107 @@ def test_the_rows_at_the_policy_files_iteration_must_be_there(paused, tmp_path):
     storage.drop_rows_after(path, "smoke", "paper", 0)
     with pytest.raises(ValueError, match="lacks this run's rows at iteration 2"):
         ex.train(TASK, METHOD, 0, from_policy=True, **_dirs(root), **KW)
+
+
+# ----------------------------------------------------------------------------- a fine-tuning (transfer --from-policy)
+
+FT = dict(profile="smoke", threads=1, progress=False, overrides=["finetune_iterations=4", "node_stats=body"])
+FT_PROFILE = "smoke+finetune_iterations=4+node_stats=body"
+
+
+def _ft_ck(root: Path) -> Path:
+    return root / "ck" / FT_PROFILE / "paper" / TASK / METHOD / "seed0"
+
+
+def _ft_rows(root: Path, kind: str = "transfer") -> list[dict]:
+    path = (storage.result_path if kind == "transfer" else storage.stats_path)(root / "results", "transfer", TASK,
+                                                                               METHOD, 0)
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def ft_paused(tmp_path_factory) -> Path:
+    """A finished smoke training and its fine-tuning (4 iterations, per-body statistics) paused at
+    its evaluation 2, every checkpoint deleted: a fresh clone of a part-done fine-tuning."""
+    root = tmp_path_factory.mktemp("ft_paused")
+    ex.train(TASK, METHOD, 0, **_dirs(root), **FT)
+    ex.transfer(TASK, METHOD, 0, stop_at=2, **_dirs(root), **FT)
+    shutil.rmtree(root / "ck")
+    return root
+
+
+def test_a_fine_tuning_continues_from_its_own_policy_file(ft_paused, tmp_path, monkeypatch):
+    from hmlib.experiments import continuation
+
+    root = _copy(ft_paused, tmp_path / "a")
+    before = _ft_rows(root)
+    file = storage.policy_path(root / "results", FT_PROFILE, TASK, METHOD, 0, True)
+    data = P.read(file, method=METHOD)
+    assert (data["phase"], data["iteration"]) == ("finetune", 2)
+    seen = {}
+    original = continuation.continuation_state
+
+    def spy(trainer, *args, **kwargs):
+        state = original(trainer, *args, **kwargs)
+        seen["obs"] = trainer.obs_norm.state_dict()
+        seen["optimizer"] = trainer.optimizer.state_dict()["state"]
+        seen["at"] = trainer.iteration
+        return state
+
+    monkeypatch.setattr("hmlib.experiments.finetuning.continuation_state", spy)
+    monkeypatch.setattr("hmlib.experiments.finetuning.finetune_start",   # the trained policy is not needed
+                        lambda *a, **k: pytest.fail("a continued fine-tuning read the trained policy"))
+    ex.transfer(TASK, METHOD, 0, from_policy=True, **_dirs(root), **FT)
+    assert torch.equal(seen["obs"]["nodes"]["mean"], data["obs_norm"]["nodes"]["mean"])  # the unseen bodies'
+    assert seen["optimizer"] == {} and seen["at"] == 2
+    rows = _ft_rows(root)
+    assert _without_seconds(r for r in rows if int(r["iteration"]) <= 2) == _without_seconds(before)
+    assert {int(r["iteration"]) for r in rows if r["continued_from"] == "2"} == {4}
+    assert {r["train_iteration"] for r in rows} == {"4"}
+    assert [r["continued_from"] for r in _ft_rows(root, "stats")] == ["", "", "2", "2"]
+    done = P.read(file, method=METHOD)
+    assert (done["iteration"], done["continued_from"]) == (4, 2)
+
+
+def test_a_fine_tuning_continuation_is_repeatable_and_resumes_exactly(ft_paused, tmp_path):
+    a, b = _copy(ft_paused, tmp_path / "a"), _copy(ft_paused, tmp_path / "b")
+    ex.transfer(TASK, METHOD, 0, from_policy=True, **_dirs(a), **FT)
+    ex.transfer(TASK, METHOD, 0, from_policy=True, stop_at=3, **_dirs(b), **FT)
+    assert storage.load_checkpoint(_ft_ck(b) / "finetune_partial.pt")["continued_from"] == 2
+    ex.transfer(TASK, METHOD, 0, resume=True, **_dirs(b), **FT)
+    assert _without_seconds(_ft_rows(a)) == _without_seconds(_ft_rows(b))
+    assert _without_seconds(_ft_rows(a, "stats")) == _without_seconds(_ft_rows(b, "stats"))
+
+
+def test_a_fine_tuning_continuation_refuses_what_it_cannot_continue(ft_paused, tmp_path):
+    root = _copy(ft_paused, tmp_path / "a")
+    rows = _ft_rows(root)
+    with pytest.raises(ValueError, match="not past the policy file's iteration 2"):
+        ex.transfer(TASK, METHOD, 0, from_policy=True, stop_at=2, **_dirs(root), **FT)
+    with pytest.raises(ValueError, match="train_iteration"):   # the file's fine-tuning started from 4, not 2
+        ex.transfer(TASK, METHOD, 0, from_policy=True, from_iteration=2, **_dirs(root), **FT)
+    assert _ft_rows(root) == rows
+    storage.drop_rows_after(storage.result_path(root / "results", "transfer", TASK, METHOD, 0), FT_PROFILE,
+                            "paper", 0, storage.result_columns("transfer"))
+    with pytest.raises(ValueError, match="lacks this run's rows at iteration 2"):
+        ex.transfer(TASK, METHOD, 0, from_policy=True, **_dirs(root), **FT)
+    storage.policy_path(root / "results", FT_PROFILE, TASK, METHOD, 0, True).unlink()
+    with pytest.raises(ValueError, match="no checkpoint and no policy file"):
+        ex.transfer(TASK, METHOD, 0, from_policy=True, **_dirs(root), **FT)
+    assert not (root / "ck").exists()
+
+
+def test_the_sweep_plan_continues_a_fine_tuning_from_its_file_only_when_asked(ft_paused, tmp_path):
+    from hmlib import grid
+    from hmlib.config import get_profile
+
+    root = _copy(ft_paused, tmp_path / "a")
+    prof = get_profile(FT_PROFILE).for_method(METHOD)
+    res, ck = root / "results", root / "ck"
+    plain = grid.plan_chain(TASK, METHOD, 0, prof, ["train", "transfer"], res, ck)
+    assert plain.run == ["transfer"] and plain.from_policy == [] and plain.resume_at == {}
+    plan = grid.plan_chain(TASK, METHOD, 0, prof, ["train", "transfer"], res, ck, from_policy=True)
+    assert plan.run == ["transfer"] and plan.skipped == ["train"] and plan.from_policy == ["transfer"]
+    assert plan.resume_at == {"transfer": 2} and "policy file at iteration 2" in plan.reason["transfer"]
+    assert grid.chain_job(plan, prof, res, ck, 1, "cpu", None, False).command("transfer", 1)[-1] == "--from-policy"

@@ -301,6 +301,10 @@ def test_overrides_reach_the_body_counts_and_the_network():
     assert profile_with_overrides("cpu", {"n_train_bodies": 15}).name == "cpu"          # the base's own value
     q = profile_with_overrides("cpu+n_train_bodies=12", {"lr": 3e-4})                   # overrides accumulate
     assert q.name == "cpu+lr=0.0003+n_train_bodies=12" and q.n_train_bodies == 12
+    longer = get_profile("cpu+finetune_iterations=100")                                # the fine-tuning's length
+    assert (longer.finetune_iterations, longer.iterations, longer.ppo) == (100, 100, get_profile("cpu").ppo)
+    with pytest.raises(ValueError, match="finetune_iterations must be >= 1"):
+        parse_overrides(["finetune_iterations=0"])
     with pytest.raises(ValueError, match="n_train_bodies must be >= 1"):
         parse_overrides(["n_train_bodies=0"])
     with pytest.raises(ValueError, match="Profile.n_train_bodies takes a int"):

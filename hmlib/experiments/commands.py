@@ -48,8 +48,8 @@ def add_run_arguments(parser: argparse.ArgumentParser, set_note: str = "transfer
                         help="robot set: paper (the paper's robots: Walker-v0, Pusher-v0, Carrier-v0) or hmlib "
                              "(generated, every task); default: paper where the task has it, else hmlib")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
-                        help="override a PPOConfig field, n_train_bodies / n_unseen_bodies, or a network option "
-                             "model.<option> (repeatable, e.g. --set node_stats=kind --set lr=3e-4 --set "
+                        help="override a PPOConfig field, n_train_bodies / n_unseen_bodies / finetune_iterations, "
+                             "or a network option model.<option> (repeatable, e.g. --set node_stats=kind --set lr=3e-4 --set "
                              "n_train_bodies=12 --set model.pos_std=1.0); "
                              "the profile name then carries it (cpu+lr=0.0003+node_stats=kind) in rows and "
                              f"checkpoint paths; {set_note}")
@@ -86,11 +86,11 @@ def add_arguments(parser: argparse.ArgumentParser, command: str) -> None:
         parser.add_argument("--resume", action="store_true",
                             help="continue from the latest checkpoint if there is one (a complete run is skipped)")
         parser.add_argument("--overwrite", action="store_true", help="discard this profile's checkpoint and rows")
-        if command == "train":
-            parser.add_argument("--from-policy", action="store_true",
-                                help="where the run has no checkpoint, continue it from its committed policy "
-                                     "file (a fresh optimiser; its rows from there say continued_from) instead "
-                                     "of starting over; with a checkpoint, the same as --resume")
+        parser.add_argument("--from-policy", action="store_true",
+                            help="where the run has no checkpoint, continue it from its committed policy "
+                                 f"file ({'seed<S>.pt' if command == 'train' else 'seed<S>-finetune.pt'}, a fresh "
+                                 "optimiser; its rows from there say continued_from) instead of starting over; "
+                                 "with a checkpoint, the same as --resume")
         parser.add_argument("--stop-at", type=pos_int, default=None, metavar="N",
                             help="pause after iteration N and its checkpoint, and export the policy of the last "
                                  "evaluation; --resume continues")
@@ -144,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
         elif cmd == "transfer":
             transfer(args.task, args.method, args.seed, resume=args.resume, overwrite=args.overwrite,
                      source=args.source, progress=not args.no_progress, stop_at=args.stop_at,
-                     from_iteration=args.from_iteration, **common)
+                     from_iteration=args.from_iteration, from_policy=args.from_policy, **common)
         elif cmd == "attention":
             attention(args.task, args.method, args.seed, body=args.body, split=args.split, layer=args.layer,
                       net=args.net, source=args.source, max_steps=args.max_steps, precision=args.precision,

@@ -11,6 +11,7 @@ from hmlib.device import check_device, sim_arch
 from hmlib.experiments.common import (check_source, close_envs, derived_seed, make_vecenv, model_with, robot_bodies,
                                       run_command, run_evaluator, run_profile, seed_everything, setup_threads,
                                       train_identity, unseen_seeds)
+from hmlib.experiments.continuation import continuation_state, finetune_file_start, read_continuation
 from hmlib.experiments.export import export_if_missing, export_policy
 from hmlib.experiments.identity import RunIdentity
 from hmlib.experiments.loop import (Stage, check_stop_at, complete_in_results, paused_note, ppo_loop,
@@ -24,7 +25,8 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
              checkpoint_dir: str | Path = "checkpoints", resume: bool = False, overwrite: bool = False,
              source: str = "latest", threads: int | None = None, device: str = "cpu",
              progress: bool = True, iterations: int | None = None, robots: str | None = None,
-             overrides: Any = None, stop_at: int | None = None, from_iteration: int | None = None) -> Path:
+             overrides: Any = None, stop_at: int | None = None, from_iteration: int | None = None,
+             from_policy: bool = False) -> Path:
     """Zero-shot + fine-tuning of a trained run on the unseen bodies; returns the CSV path.
 
     ``source``: "latest" (the final weights, default) or "best" (best mean training evaluation).
@@ -45,7 +47,14 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     iteration to start from (None: the profile's last, a complete training); an earlier one must be
     an evaluated iteration, and the training checkpoint (``latest``, paused there by ``stop_at``) or
     the policy file must stand at it. Every row records it (``train_iteration``); ``resume`` goes on
-    from the start the fine-tuning began with (None) and refuses another."""
+    from the start the fine-tuning began with (None) and refuses another.
+
+    ``from_policy``: where the fine-tuning has no checkpoint, continue it from its committed
+    fine-tuning policy file (``seed<S>-finetune.pt``, left by a fine-tuning paused with ``stop_at``
+    at an evaluation N, with its critic and the unseen bodies' statistics) instead of starting
+    over: its rows up to N stay, a fresh optimiser starts, and its rows past N record
+    ``continued_from`` N (:mod:`hmlib.experiments.continuation`). Where a checkpoint exists the
+    fine-tuning resumes from it exactly, as with ``resume``."""
     from hmlib.policies import start_weights
     from hmlib.ppo import PPOTrainer, gather_obs_stats
 
@@ -64,10 +73,13 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     start_iteration = check_from_iteration(from_iteration, source, prof)
     # the training iteration the fine-tuning to resume began from (None: nothing to resume)
     started = int(load_checkpoint(stage.latest).get("train_iteration", prof.iterations)) \
-        if resume and stage.latest.exists() else None
+        if (resume or from_policy) and stage.latest.exists() else None
     resuming = started is not None and not overwrite
     if resuming and from_iteration is None:  # --resume goes on with the start the fine-tuning began from
         start_iteration = started
+    continuing = from_policy and not overwrite and not stage.latest.exists()
+    if continuing and from_iteration is None:  # --from-policy goes on with the start its file began from
+        start_iteration = finetune_file_start(results_dir, prof, task, method, seed, robots) or start_iteration
     if complete_in_results(stage, results_dir, "transfer", prof, task, method, seed, robots, overwrite):
         return stage.csv_path
     st = read_status(stage.status)
@@ -78,17 +90,24 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
         print(f"transfer {task} {method} seed{seed} ({prof.name}, {robots} robots) is complete: nothing to do")
         export_if_missing(results_dir, checkpoint_dir, prof, task, method, seed, finetune=True, robots=robots)
         return stage.csv_path
-    # a fresh start needs the trained policy (checked before prepare_stage touches any row); a resumed
-    # fine-tuning has its weights and statistics in its checkpoint, whatever the training did since
-    start = None if resuming else finetune_start(ck, source, results_dir, prof, task, method, seed, robots,
-                                                 train_identity(task, method, seed, prof, robots, device),
-                                                 start_iteration)
     bodies = robot_bodies(task, "unseen", prof.n_unseen_bodies, robots)
     identity = RunIdentity.of("finetune", task, method, seed, prof, bodies, robots, device, source=source,
                               train_iteration=start_iteration)
-    state = prepare_stage(stage, identity, resume, overwrite)
-    if stopped_early(stage, state, stop_at):
-        return stage.csv_path
+    if continuing:  # the fine-tuning's own file: the trained policy is not needed
+        start = read_continuation(results_dir, prof, task, method, seed, robots, identity, stage.csv_path)
+        if stop_at is not None and stop_at <= int(start["iteration"]):
+            raise ValueError(f"--stop-at {stop_at} is not past the policy file's iteration {start['iteration']}")
+        if stage.partial is not None:
+            stage.partial.unlink(missing_ok=True)
+        state = None
+    else:  # a fresh start needs the trained policy (checked before prepare_stage touches any row); a
+        # resumed fine-tuning has its weights and statistics in its checkpoint, whatever the training did since
+        start = None if resuming else finetune_start(ck, source, results_dir, prof, task, method, seed, robots,
+                                                     train_identity(task, method, seed, prof, robots, device),
+                                                     start_iteration)
+        state = prepare_stage(stage, identity, resume or from_policy, overwrite)
+        if stopped_early(stage, state, stop_at):
+            return stage.csv_path
     if start is None:  # the model is built from the checkpoint's weights; ppo_loop loads its whole state
         start = resumed_start(state, task, prof, bodies, robots)
     ft_seed = derived_seed(seed, 2)
@@ -98,11 +117,18 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
     env = make_vecenv(task, bodies, copies, env_seed, n_threads, arch)
     model, obs_norm = model_with(start_weights(start), start["obs_norm"], method, env.global_dim, prof, device)
     per_body = obs_norm.node_stats == "body"
-    if per_body:
+    if per_body and not continuing:  # a continued fine-tuning's file holds the unseen bodies' statistics
         obs_norm = obs_norm.for_new_bodies(len(bodies))
     trainer = PPOTrainer(env, model, bodies, prof.ppo, seed=ft_seed, obs_norm=obs_norm, freeze_obs=not per_body,
                          total_iterations=prof.finetune_iterations, device=device)
-    if per_body and state is None:  # a resumed run has these statistics in its checkpoint
+    if continuing:
+        state = continuation_state(trainer, start, stage.csv_path, stage.stats_path, None, prof, robots, seed,
+                                   prof.ppo.eval_select)
+        print(f"transfer {task} {method} seed{seed}: no fine-tuning checkpoint in {ck}; continuing from its "
+              f"fine-tuning policy file at iteration {state['continued_from']} (bf16 weights, observation "
+              f"statistics{', reward statistics' if 'reward_scaler' in start else ''}; a fresh optimiser): its "
+              f"rows past {state['continued_from']} record continued_from={state['continued_from']}")
+    elif per_body and state is None:  # a resumed run has these statistics in its checkpoint
         gather_obs_stats(env, model, obs_norm, bodies, prof.ppo.n_steps, stats_seed, device)
     evaluator = run_evaluator(task, bodies, prof, n_threads, device)
     try:
