@@ -71,6 +71,16 @@ def read_continuation(results_dir: str | Path, prof: Profile, task: str, method:
     return data
 
 
+def check_continuation_stop(data: dict[str, Any], stop_at: int | None, partial: Path | None) -> None:
+    """Before a run continues from the policy dict ``data``: ValueError unless ``stop_at`` (None:
+    run to the end) is past the file's iteration; then remove the stage's ``partial`` checkpoint
+    (left by a run whose evaluation checkpoints are gone, it cannot go on)."""
+    if stop_at is not None and stop_at <= int(data["iteration"]):
+        raise ValueError(f"--stop-at {stop_at} is not past the policy file's iteration {data['iteration']}")
+    if partial is not None:
+        partial.unlink(missing_ok=True)
+
+
 def finetune_file_start(results_dir: str | Path, prof: Profile, task: str, method: str, seed: int,
                         robots: str) -> int | None:
     """The training iteration the committed fine-tuning policy file of this run started from

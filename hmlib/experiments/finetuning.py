@@ -11,7 +11,8 @@ from hmlib.device import check_device, sim_arch
 from hmlib.experiments.common import (check_source, close_envs, derived_seed, make_vecenv, model_with, robot_bodies,
                                       run_command, run_evaluator, run_profile, seed_everything, setup_threads,
                                       train_identity, unseen_seeds)
-from hmlib.experiments.continuation import continuation_state, finetune_file_start, read_continuation
+from hmlib.experiments.continuation import (check_continuation_stop, continuation_state, finetune_file_start,
+                                            read_continuation)
 from hmlib.experiments.export import export_if_missing, export_policy
 from hmlib.experiments.identity import RunIdentity
 from hmlib.experiments.loop import (Stage, check_stop_at, complete_in_results, paused_note, ppo_loop,
@@ -95,10 +96,7 @@ def transfer(task: str, method: str, seed: int = 0, profile: str = "cpu", result
                               train_iteration=start_iteration)
     if continuing:  # the fine-tuning's own file: the trained policy is not needed
         start = read_continuation(results_dir, prof, task, method, seed, robots, identity, stage.csv_path)
-        if stop_at is not None and stop_at <= int(start["iteration"]):
-            raise ValueError(f"--stop-at {stop_at} is not past the policy file's iteration {start['iteration']}")
-        if stage.partial is not None:
-            stage.partial.unlink(missing_ok=True)
+        check_continuation_stop(start, stop_at, stage.partial)
         state = None
     else:  # a fresh start needs the trained policy (checked before prepare_stage touches any row); a
         # resumed fine-tuning has its weights and statistics in its checkpoint, whatever the training did since

@@ -7,7 +7,7 @@ from typing import Any
 from hmlib.device import check_device, sim_arch
 from hmlib.experiments.common import (build_model, close_envs, make_vecenv, robot_bodies, run_evaluator, run_profile,
                                       seed_everything, setup_threads, train_identity, zero_shot_evaluator)
-from hmlib.experiments.continuation import continuation_state, read_continuation
+from hmlib.experiments.continuation import check_continuation_stop, continuation_state, read_continuation
 from hmlib.experiments.export import export_if_missing, export_policy
 from hmlib.experiments.identity import RunIdentity
 from hmlib.experiments.loop import (Stage, check_stop_at, complete_in_results, paused_note, ppo_loop,
@@ -66,10 +66,7 @@ def train(task: str, method: str, seed: int = 0, profile: str = "cpu", results_d
     if from_policy and not overwrite and not stage.latest.exists():
         start = read_continuation(results_dir, prof, task, method, seed, robots, identity, stage.csv_path)
         state = None
-        if stop_at is not None and stop_at <= int(start["iteration"]):
-            raise ValueError(f"--stop-at {stop_at} is not past the policy file's iteration {start['iteration']}")
-        if stage.partial is not None:
-            stage.partial.unlink(missing_ok=True)
+        check_continuation_stop(start, stop_at, stage.partial)
     else:
         state = prepare_stage(stage, identity, resume or from_policy, overwrite)
     if stopped_early(stage, state, stop_at):
