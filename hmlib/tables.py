@@ -531,8 +531,9 @@ def transfer_sentences(table: pd.DataFrame, metric: str = "stochastic") -> list[
 
 def _fine_tuning_ranking(task: str, t: pd.DataFrame, pre: str) -> str | None:
     """The methods of one task ordered by their fine-tuning gain since zero-shot, ours beside the
-    paper's over the same iterations; None with fewer than two methods, and a sentence saying so
-    where they have reached different fine-tuning iterations (gains are compared only at one)."""
+    paper's over the same iterations, saying where every method has one seed; None with fewer than
+    two methods, and a sentence saying so where they have reached different fine-tuning iterations
+    (gains are compared only at one)."""
     t = t[t["iteration"] > 0]
     if t["method"].nunique() < 2:
         return None
@@ -547,6 +548,8 @@ def _fine_tuning_ranking(task: str, t: pd.DataFrame, pre: str) -> str | None:
     if not any(math.isnan(v) for v in paper.values()):
         same = sorted(ours, key=ours.get) == sorted(paper, key=paper.get)
         line += f"; the paper's {_ranked(paper)}" + (", the same order" if same else ", another order")
+    if (t["seeds"].astype(int) == 1).all():
+        line += " (one seed per method: close gains may change places with more seeds)"
     return line + "."
 
 

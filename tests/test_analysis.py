@@ -375,7 +375,10 @@ def test_the_transfer_sentences_say_who_leads_zero_shot_and_how_fast_each_fine_t
     paper = (table["paper_at_iteration"] - table["paper_zero_shot"]).sort_values(ascending=False)
     assert lines[3] == "Walker-v0 fine-tuning ranking over 2 iterations (gain since zero-shot): HM-D +2.00 > " \
         "MetaMorph +1.00; the paper's " + " > ".join(f"{T.METHOD_LABELS[m]} {g:+.2f}" for m, g in paper.items()) \
-        + (", the same order." if paper.index[0] == "hm-d" else ", another order.")
+        + (", the same order" if paper.index[0] == "hm-d" else ", another order") \
+        + " (one seed per method: close gains may change places with more seeds)."
+    two_seeds = pd.concat([df, df[df["method"] == "hm-d"].assign(seed=1)])
+    assert T.transfer_sentences(T.transfer_table(two_seeds))[3].endswith("order.")
     apart = df[(df["method"] == "hm-d") | (df["iteration"] < 2)]
     apart = pd.concat([apart, _rows(kind="transfer", method="metamorph", iters=(1,), ret=lambda it, b: 4.0)
                        .assign(eval_return_stochastic=4.0, train_iteration=50)])
