@@ -8,7 +8,8 @@ sets them beside the paper's digitised curve (``hmlib/data/paper_curves.csv``, l
 interpolated between its points, which are 50 iterations apart) and writes
 ``figures/fidelity_<task>_<method>.{png,svg}`` plus a markdown table
 ``figures/fidelity_<task>_<method>.md``. The last line printed is one JSON object: per profile and
-seed, the mean returns (both metrics) at every evaluation, the paper's value there, the gate, and
+seed, the mean returns (both metrics) at every evaluation, the precision its rows were computed in
+(a run continued on another kind of CPU may change it), the paper's value there, the gate, and
 the PPO diagnostics of the iterations before each evaluation (``results/stats/``, when the run wrote them).
 ``--all`` makes every comparison of :data:`COMPARISONS` that has rows (``make figures``), and its
 last line lists them.
@@ -42,8 +43,10 @@ def variant_curves(df: pd.DataFrame, profiles: Sequence[str]) -> pd.DataFrame:
     """Mean over the training bodies per (profile, seed, iteration), both metrics.
 
     ``df``: training rows (:func:`hmlib.results.read_results`) of one task, method and robot set.
-    Returns columns profile, seed, iteration, env_steps, deterministic, stochastic, n_bodies
-    (stochastic NaN where a row has no stochastic evaluation)."""
+    Returns columns profile, seed, iteration, env_steps, deterministic, stochastic, n_bodies,
+    precision (stochastic NaN where a row has no stochastic evaluation; precision: what the run
+    computed in when it wrote the rows, ``bf16``, ``fp32``, both joined by ``/`` where they differ,
+    empty where the rows do not say)."""
     frames = []
     train = df[(df["phase"] == "train") & (df["split"] == "train")]
     for profile in profiles:
@@ -54,11 +57,21 @@ def variant_curves(df: pd.DataFrame, profiles: Sequence[str]) -> pd.DataFrame:
         sto = per_seed_curves(rows, "stochastic")[["seed", "iteration", "mean_return"]]
         out = det.rename(columns={"mean_return": "deterministic"}).merge(
             sto.rename(columns={"mean_return": "stochastic"}), on=["seed", "iteration"], how="left")
-        frames.append(out.assign(profile=profile))
-    cols = ["profile", "seed", "iteration", "env_steps", "deterministic", "stochastic", "n_bodies"]
+        out = out.merge(_precisions(rows), on=["seed", "iteration"], how="left")
+        frames.append(out.assign(profile=profile, precision=out["precision"].fillna("")))
+    cols = ["profile", "seed", "iteration", "env_steps", "deterministic", "stochastic", "n_bodies", "precision"]
     if not frames:
         return pd.DataFrame(columns=cols)
     return pd.concat(frames, ignore_index=True)[cols]
+
+
+def _precisions(rows: pd.DataFrame) -> pd.DataFrame:
+    """Per (seed, iteration) of ``rows``: the precisions its rows name, sorted, joined by ``/``."""
+    if "precision" not in rows.columns:
+        return pd.DataFrame({"seed": rows["seed"], "iteration": rows["iteration"], "precision": ""}).drop_duplicates()
+    named = rows.assign(precision=rows["precision"].fillna("").astype(str))
+    return (named.groupby(["seed", "iteration"])["precision"]
+            .agg(lambda s: "/".join(sorted(set(v for v in s if v)))).reset_index())
 
 
 def paper_curve(task: str, method: str) -> pd.DataFrame:
@@ -151,13 +164,16 @@ def plot_fidelity(cv: pd.DataFrame, paper: pd.DataFrame, task: str, method: str,
 COMPARISONS: tuple[tuple[str, str, str, tuple[str, ...]], ...] = (
     ("Walker-v0", "hm-d", "paper", ("cpu", "cpu+node_stats=kind", "cpu+model.pos_std=1.0")),
     # MetaMorph: the paper's code's options (the default), each reverted alone, ours before them
-    # (all three reverted; the run made before they became the default), and the paper's empty cells
+    # (all three reverted; the run made before they became the default), the paper's empty cells,
+    # and each precision forced (the default's seed 0 computed in fp32 to iteration 30, its seed 1
+    # and most ablations in bf16)
     ("Walker-v0", "metamorph", "paper", ("cpu",
                                          "cpu+model.embed_bias=zero+model.identical_layers=False+model.pos_std=0.02",
                                          "cpu+model.embed_bias=zero+model.identical_layers=False",
                                          "cpu+model.pos_std=0.02", "cpu+model.embed_bias=zero",
                                          "cpu+model.identical_layers=False",
-                                         "cpu+empty_inputs=paper+model.mask_empty=False", "cpu+precision=fp32")),
+                                         "cpu+empty_inputs=paper+model.mask_empty=False", "cpu+precision=fp32",
+                                         "cpu+precision=bf16")),
     ("Pusher-v0", "hm-d", "paper", ("cpu",)),
 )
 
@@ -229,6 +245,7 @@ def compare(task: str, method: str, robots: str, profiles: Sequence[str], seeds:
             "profile": profile, "seed": int(seed), "iterations": [int(i) for i in r["iteration"]],
             "deterministic": [round(float(v), 4) for v in r["deterministic"]],
             "stochastic": [None if math.isnan(v) else round(float(v), 4) for v in r["stochastic"]],
+            "precision": [str(v) for v in r["precision"]],
             "paper": [None if math.isnan(v) else round(float(v), 3) for v in r["paper"]],
             "gate": gate(cv, paper, profile, int(seed)),
             "diagnostics": diag[(diag["profile"] == profile) & (diag["seed"] == seed)]

@@ -40,6 +40,18 @@ def test_variant_curves_average_bodies_per_profile():
     assert (r["deterministic"], r["stochastic"], r["n_bodies"]) == pytest.approx((0.7, 2.0, 3))
 
 
+def test_variant_curves_name_each_evaluations_precision():
+    """A run continued on another CPU kind changes precision: each evaluation says what its rows say."""
+    rows = _run_rows("cpu", 0, {0: (0.0, 0.1), 10: (0.5, 1.0), 20: (0.9, 1.5)})
+    rows.loc[rows["iteration"] == 0, "precision"] = "fp32"
+    rows.loc[(rows["iteration"] == 20) & (rows["body"] == 0), "precision"] = "fp32"
+    cv = FD.variant_curves(rows, ["cpu"]).set_index("iteration")
+    assert cv.loc[0, "precision"] == "fp32" and cv.loc[10, "precision"] == "bf16"
+    assert cv.loc[20, "precision"] == "bf16/fp32"
+    old = FD.variant_curves(rows.drop(columns=["precision"]), ["cpu"])  # rows from before the column
+    assert list(old["precision"]) == ["", "", ""]
+
+
 def test_table_interpolates_the_paper_between_its_points():
     paper = FD.paper_curve("Walker-v0", "hm-d")
     cv = FD.variant_curves(_run_rows("cpu", 0, {10: (0.2, 1.0)}), ["cpu"])
@@ -75,6 +87,7 @@ def test_command_writes_figure_and_table(tmp_path, capsys):
     assert out["runs"][0]["diagnostics"]["approx_kl"] == [0.002] and out["runs"][1]["diagnostics"]["iteration"] == []
     assert [r["profile"] for r in out["runs"]] == ["cpu", "cpu+node_stats=kind"]
     assert out["runs"][1]["stochastic"] == [0.1, 1.5] and out["runs"][0]["gate"]["status"] == "not reached"
+    assert out["runs"][1]["precision"] == ["bf16", "bf16"]
     for ext in ("png", "svg", "md"):
         assert (tmp_path / "fig" / f"fidelity_Walker-v0_hm-d.{ext}").is_file()
 
