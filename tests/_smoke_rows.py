@@ -73,8 +73,11 @@ def write(results_dir: Path, out: Path) -> None:
 def read_expected(name: str) -> list[dict[str, str]] | None:
     """The recorded rows of ``name`` for this CPU kind (None: not recorded on this kind); a column
     added to the results after they were recorded reads as its legacy default
-    (:data:`hmlib.storage.LEGACY_DEFAULTS`), as the results loader reads old files."""
-    from hmlib.storage import LEGACY_DEFAULTS, RESULT_COLUMNS, STATS_COLUMNS
+    (:data:`hmlib.storage.LEGACY_DEFAULTS`), as the results loader reads old files, except a
+    transfer row's ``train_iteration``: rows recorded before it fine-tuned from the end of the
+    chain's training, so it reads as the smoke profile's iteration count."""
+    from hmlib.config import get_profile
+    from hmlib.storage import LEGACY_DEFAULTS, STATS_COLUMNS, result_columns
 
     path = expected_dir() / f"{name.replace('/', '_')}.csv"
     if not path.is_file():
@@ -83,9 +86,11 @@ def read_expected(name: str) -> list[dict[str, str]] | None:
         rows = list(csv.DictReader(f))
     if name == "attention":
         return rows
-    columns = STATS_COLUMNS if name.startswith("stats/") else RESULT_COLUMNS
-    return [{c: r.get(c, LEGACY_DEFAULTS.get(c)) for c in columns if c in r or c in LEGACY_DEFAULTS}
-            for r in rows]
+    columns = STATS_COLUMNS if name.startswith("stats/") else result_columns(name)
+    defaults = dict(LEGACY_DEFAULTS)
+    if name == "transfer":
+        defaults["train_iteration"] = str(get_profile("smoke").iterations)
+    return [{c: r.get(c, defaults.get(c)) for c in columns if c in r or c in defaults} for r in rows]
 
 
 if __name__ == "__main__":
