@@ -58,7 +58,7 @@ def variant_curves(df: pd.DataFrame, profiles: Sequence[str]) -> pd.DataFrame:
         out = det.rename(columns={"mean_return": "deterministic"}).merge(
             sto.rename(columns={"mean_return": "stochastic"}), on=["seed", "iteration"], how="left")
         out = out.merge(_precisions(rows), on=["seed", "iteration"], how="left")
-        frames.append(out.assign(profile=profile, precision=out["precision"].fillna("")))
+        frames.append(out.assign(profile=profile))
     cols = ["profile", "seed", "iteration", "env_steps", "deterministic", "stochastic", "n_bodies", "precision"]
     if not frames:
         return pd.DataFrame(columns=cols)
@@ -66,12 +66,10 @@ def variant_curves(df: pd.DataFrame, profiles: Sequence[str]) -> pd.DataFrame:
 
 
 def _precisions(rows: pd.DataFrame) -> pd.DataFrame:
-    """Per (seed, iteration) of ``rows``: the precisions its rows name, sorted, joined by ``/``."""
-    if "precision" not in rows.columns:
-        return pd.DataFrame({"seed": rows["seed"], "iteration": rows["iteration"], "precision": ""}).drop_duplicates()
-    named = rows.assign(precision=rows["precision"].fillna("").astype(str))
-    return (named.groupby(["seed", "iteration"])["precision"]
-            .agg(lambda s: "/".join(sorted(set(v for v in s if v)))).reset_index())
+    """Per (seed, iteration) of ``rows``: the precisions its rows name, sorted, joined by ``/``
+    (files from before the column read as the loader's legacy default, :func:`hmlib.results.validate_results`)."""
+    return (rows.groupby(["seed", "iteration"])["precision"]
+            .agg(lambda s: "/".join(sorted({str(v) for v in s.dropna() if str(v)}))).reset_index())
 
 
 def paper_curve(task: str, method: str) -> pd.DataFrame:

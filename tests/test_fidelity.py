@@ -13,6 +13,7 @@ import pytest
 
 from hmlib import fidelity as FD, storage
 from hmlib.cli import main
+from hmlib.results import validate_results
 
 
 def _run_rows(profile: str, seed: int, values: dict[int, tuple[float, float]], bodies: int = 3) -> pd.DataFrame:
@@ -48,8 +49,11 @@ def test_variant_curves_name_each_evaluations_precision():
     cv = FD.variant_curves(rows, ["cpu"]).set_index("iteration")
     assert cv.loc[0, "precision"] == "fp32" and cv.loc[10, "precision"] == "bf16"
     assert cv.loc[20, "precision"] == "bf16/fp32"
-    old = FD.variant_curves(rows.drop(columns=["precision"]), ["cpu"])  # rows from before the column
-    assert list(old["precision"]) == ["", "", ""]
+    # rows from before the column, as the loader reads them (hmlib.results.validate_results)
+    old = FD.variant_curves(validate_results(rows.drop(columns=["precision"]), "train"), ["cpu"])
+    assert list(old["precision"]) == ["fp32", "fp32", "fp32"]
+    unsaid = rows.assign(precision=float("nan"))                      # empty cells: nothing to name
+    assert list(FD.variant_curves(unsaid, ["cpu"])["precision"]) == ["", "", ""]
 
 
 def test_table_interpolates_the_paper_between_its_points():
