@@ -75,7 +75,8 @@ def read_expected(name: str) -> list[dict[str, str]] | None:
     added to the results after they were recorded reads as its legacy default
     (:data:`hmlib.storage.LEGACY_DEFAULTS`), as the results loader reads old files, except a
     transfer row's ``train_iteration``: rows recorded before it fine-tuned from the end of the
-    chain's training, so it reads as the smoke profile's iteration count."""
+    chain's training, so it reads as the smoke profile's iteration count (the rule
+    :func:`hmlib.tables.row_starts` applies to such rows)."""
     from hmlib.config import get_profile
     from hmlib.storage import LEGACY_DEFAULTS, STATS_COLUMNS, result_columns
 
